@@ -1,0 +1,1 @@
+"""Pieces shared by flightsim, recon and review: strict configuration and frame/rotation conventions."""
