@@ -1,0 +1,45 @@
+# The two commands a new user needs (see README):
+#   make sample   set everything up, then run the main job on the shipped sample
+#   make test     set everything up, then run lint and the test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: sample test setup lint clean
+
+setup: $(STAMP)
+
+# System libraries first (open3d needs libusb-1.0), then the virtual environment and the package.
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' || \
+	  { echo "error: Python >= 3.11 is required ($(PYTHON) is $$($(PYTHON) --version 2>&1)); set PYTHON=python3.11"; exit 1; }
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing the system library libusb-1.0 (needed by open3d) with apt-get"; \
+	    (apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null)) || \
+	     { echo "error: could not install libusb-1.0-0; install it and rerun"; exit 1; }; \
+	  else \
+	    echo "error: the system library libusb-1.0 (needed by open3d) is missing."; \
+	    echo "       fix: sudo apt-get install libusb-1.0-0   (Fedora: sudo dnf install libusb1; macOS: brew install libusb)"; \
+	    exit 1; \
+	  fi; \
+	fi
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+sample: $(STAMP)
+	$(BIN)/flightsim fly configs/tower.toml -o runs/sample-flight
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
+	$(BIN)/pytest
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -1,0 +1,190 @@
+"""Benchmark of the SfM stage (recon.sfm) against pycolmap's plain path, and of CLAHE's effect on SIFT.
+
+Part 1 — SfM. Keyframes are rendered (tests/synthetic_scene.py, 640x480, ray cast) along a helix around
+a textured tower: N frames for one turn and 2N for two turns at the same spacing (a mission twice as
+long). The camera-centre priors are the true centres plus Gaussian noise (σ per axis, default 0.3 m).
+On the same images, in the same run:
+- ours: known intrinsics, priors with covariance, SIFT, spatial matching on the priors (3-D) plus
+  per-agent sequential neighbours, incremental mapping with prior-weighted BA, final prior BA;
+- baseline: the same database and SIFT, exhaustive matching, incremental mapping without priors,
+  then a robust similarity onto the prior positions (align_reconstruction_to_locations).
+The table gives the time per sub-step, end to end, registered frames, camera-centre error against the
+truth (RMSE / median) for ours, the baseline and the priors, and the time ratios baseline / ours.
+
+Part 2 — CLAHE. Close-up frames of a textured tower and of a white (3 % contrast) tower; COLMAP SIFT
+keypoints per frame on the originals and on the CLAHE copies.
+
+Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--sigma 0.3] [--seed 0] [--workdir DIR]
+Timings on shared machines vary up to 2x between runs: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for the scene helper in tests/
+
+from recon import colmap  # noqa: E402
+from recon.enhance import EnhanceConfig, enhance_frames  # noqa: E402
+from recon.frames import image_name  # noqa: E402
+from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm  # noqa: E402
+from tests.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
+
+STEPS = ("extract", "match", "mapping", "align/final BA", "total")
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _steps(res: SfmResult) -> dict[str, float]:
+    t = res.stats["timings_s"]
+    return {
+        "extract": t.get("extract", 0.0),
+        "match": t.get("match", 0.0) + t.get("match_spatial", 0.0) + t.get("match_sequential", 0.0),
+        "mapping": t.get("mapping", 0.0),
+        "align/final BA": t.get("align", 0.0) + t.get("final_ba", 0.0),
+        "total": t["total"],
+    }
+
+
+def bench_sfm(root: Path, n: int, sigma_m: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    scene = make_scene(rng)
+    poses = helix_poses(2 * n, radius_m=6.0, z0_m=1.5, z1_m=4.5, turns=2.0)
+    t0 = time.perf_counter()
+    ds = render_dataset(
+        root / "images",
+        rng,
+        width=640,
+        height=480,
+        prior_sigma_m=sigma_m,
+        supersample=1,
+        scene=scene,
+        poses=poses,
+    )
+    print(f"rendered {len(ds.frames)} frames at 640x480 in {time.perf_counter() - t0:.1f} s")
+    ours_cfg = SfmConfig(num_threads=2, seed=seed)
+    base_cfg = dataclasses.replace(
+        ours_cfg,
+        pairing="exhaustive",
+        use_prior_position=False,
+        align_without_priors=True,
+        sequential_overlap=0,
+    )
+    rows = []
+    for count in (n, 2 * n):
+        frames = ds.frames[:count]
+        log = root / f"colmap_{count}.log"
+        res = {}
+        for name, cfg in (("baseline", base_cfg), ("ours", ours_cfg)):
+            res[name] = run_sfm(frames, ds.image_dir, root / f"{name}_{count}", cfg, log)
+            print(
+                f"  N={count} {name}: done in {res[name].stats['timings_s']['total']:.1f} s, "
+                f"peak RSS {_peak_rss_mib():.0f} MiB",
+                flush=True,
+            )
+        ids = [f.frame_id for f in frames]
+        rows.append((count, res, ids))
+
+    truth = ds.world_from_cam_true
+    print()
+    print(f"SfM on rendered keyframes, 640x480, priors σ = {sigma_m} m per axis, 2 threads")
+    head = f"{'N':>4} {'method':<9}" + "".join(f"{s + ' s':>16}" for s in STEPS)
+    head += f"{'reg':>6}{'models':>8}{'pairs':>7}{'reproj px':>10}{'RMSE m':>9}{'median m':>9}{'max m':>8}"
+    print(head)
+    for count, res, ids in rows:
+        for name in ("baseline", "ours"):
+            r = res[name]
+            e = pose_errors(r.frames, truth, "refined")
+            st = _steps(r)
+            models = "/".join(str(m["registered"]) for m in r.stats["models"]) or "-"
+            line = f"{count:>4} {name:<9}" + "".join(f"{st[s]:>16.2f}" for s in STEPS)
+            line += f"{r.num_registered:>6}{models:>8}{r.stats['pairing']['verified_pairs']:>7}"
+            line += f"{r.stats['mean_reprojection_error_px']:>10.3f}"
+            line += f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
+            print(line)
+        p = pose_errors(res["ours"].frames, truth, "prior", frame_ids=ids)
+        print(
+            f"{count:>4} {'priors':<9}"
+            + " " * (16 * len(STEPS) + 21 + 10)
+            + f"{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}{p.centre_max_m:>8.3f}"
+        )
+    print()
+    print("time ratio baseline / ours")
+    print(f"{'N':>4}" + "".join(f"{s:>16}" for s in ("match", "match+map", "total")))
+    for count, res, _ in rows:
+        b, o = _steps(res["baseline"]), _steps(res["ours"])
+        mm_b = b["match"] + b["mapping"] + b["align/final BA"]
+        mm_o = o["match"] + o["mapping"] + o["align/final BA"]
+        print(
+            f"{count:>4}{b['match'] / o['match']:>16.2f}{mm_b / mm_o:>16.2f}{b['total'] / o['total']:>16.2f}"
+        )
+    print(f"peak RSS {_peak_rss_mib():.0f} MiB (ru_maxrss, whole process)")
+
+
+def bench_clahe(root: Path, seed: int, n: int = 6) -> None:
+    rng = np.random.default_rng(seed + 1)
+    cfg = EnhanceConfig()
+    print()
+    print(
+        f"COLMAP SIFT keypoints per 640x480 close-up of the tower (mean over {n} frames), CLAHE clip "
+        f"{cfg.clip_limit}, {cfg.tile_grid}x{cfg.tile_grid} tiles"
+    )
+    print(f"{'surface':<22}{'original':>10}{'CLAHE':>10}{'ratio':>8}")
+    for label, contrast in (("textured tower", 1.0), ("white tower (3 %)", 0.03)):
+        scene = make_scene(rng, tower_radius_m=3.0, tower_contrast=contrast)
+        # 2 m from a 3 m radius tower: its surface fills the whole image.
+        poses = helix_poses(n, radius_m=5.0, z0_m=4.0, z1_m=5.0, turns=0.3, look_down_m=0.0)
+        d = root / f"clahe_{contrast}"
+        ds = render_dataset(
+            d / "orig", rng, n=n, width=640, height=480, supersample=1, scene=scene, poses=poses
+        )
+        enhance_frames(ds.frames, d / "orig", d / "clahe", cfg)
+        counts = {}
+        for kind in ("orig", "clahe"):
+            names = [image_name(f) for f in ds.frames]
+            cam = colmap.camera_from_opencv(ds.K, np.zeros(4), 640, 480)
+            db = d / f"{kind}.db"
+            colmap.create_database(db, [cam], [colmap.ImageSpec(nm, 0) for nm in names])
+            with colmap.colmap_log(d / "colmap.log"):
+                colmap.extract_sift(db, d / kind, names, colmap.SiftOptions(num_threads=2))
+            counts[kind] = float(np.mean(list(colmap.keypoint_counts(db).values())))
+        grey = cv2.imread(str(d / "orig" / image_name(ds.frames[0])), cv2.IMREAD_GRAYSCALE)
+        print(
+            f"{label:<22}{counts['orig']:>10.0f}{counts['clahe']:>10.0f}{counts['clahe'] / counts['orig']:>8.2f}"
+            f"   (grey std {grey.std():.1f})"
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=40, help="frames per helix turn (N); 2N are also run")
+    ap.add_argument("--sigma", type=float, default=0.3, help="prior noise per axis, m")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the artifacts here")
+    ap.add_argument("--skip-clahe", action="store_true")
+    args = ap.parse_args()
+    root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        bench_sfm(root, args.n, args.sigma, args.seed)
+        if not args.skip_clahe:
+            bench_clahe(root, args.seed)
+    finally:
+        if args.workdir is None:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

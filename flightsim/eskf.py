@@ -1,0 +1,665 @@
+"""UWB-inertial error-state EKF (MSF style) at the IMU rate, with delayed-measurement handling.
+
+Units: SI (m, s, rad). Frames: site frame (z up) for position and velocity, body FLU for the IMU, and
+`world_from_body` (3x3) for attitude. Gravity g_w = (0, 0, −g).
+
+State. Nominal: position p, velocity v, attitude R = world_from_body, gyro bias b_g, accel bias b_a and,
+with `estimate_range_biases`, one constant range bias per anchor. Error state (in this order, the order of
+`NavEstimate.covariance`): δp, δv, δθ, δb_g, δb_a [, δb_r]. The attitude error is local (body frame):
+R_true = R · Exp(δθ), as in MSF and Solà's "Quaternion kinematics for the error-state Kalman filter".
+
+Propagation (`propagate`, every IMU sample): the nominal state is integrated with the mean of the previous
+and the current sample (attitude by the exact SO(3) exponential, velocity/position by the trapezoid). The
+error dynamics δẋ = F δx + G n with white gyro/accel noise and random-walk biases (densities as in
+`ImuConfig`; the filter models the bias as a random walk — the Gauss–Markov correlation times of the
+sensor, 300–1000 s, are longer than a mission) is discretised as
+    Φ = I + F dt + (F dt)²/2,
+    Q_d = Q_c dt + (F Q_c + Q_c Fᵀ) dt²/2 + (F Q_c Fᵀ + (F² Q_c + Q_c F²ᵀ)/2) dt³/3
+(the integral ∫ Φ(s) Q_c Φ(s)ᵀ ds to third order in dt, with Φ(s) ≈ I + F s + F² s²/2; G Q_c Gᵀ is
+diagonal because R Rᵀ = I). The
+test suite checks this against the exact Van Loan matrix exponential (`discretisation = "van_loan"`).
+
+Ranges (`update_range`): h = ‖p − a‖ (+ b_r), scalar sequential updates with a χ² innovation gate
+(ν²/S ≤ gate_sigma², one degree of freedom). A gate can lock a filter out: once it is confidently wrong it
+rejects the good ranges that would correct it. So when more than `recovery_reject_fraction` of the last
+`recovery_window` ranges were rejected — more than NLOS from a tower hides — the position and velocity
+variances are widened by the median rejected innovation squared (per second for velocity), so the ranges
+pass again and pull the filter back.
+
+Delayed measurements: the filter keeps a ring buffer (`buffer_s`) of nominal states, covariances and IMU
+samples. A range measured at t < now is fused into the buffered state at or just before t (its prediction
+extrapolated by v·Δt to the exact measurement time, Δt < one IMU period) and the later buffer entries are
+re-propagated from their stored IMU samples. Re-propagation is lazy: several ranges arriving in one step
+cost one re-propagation. Ranges older than the buffer are dropped (counted as stale).
+
+Initialisation (automatic, from the first data): once `init_min_imu_samples` IMU samples and ranges from
+`init_min_anchors` distinct anchors within `init_window_s` are in, the position comes from robust nonlinear
+least-squares multilateration (scipy.optimize.least_squares, soft-L1 loss) with covariance (JᵀJ)⁻¹ from its
+Jacobian. All anchors of the paper lie at z = 0: a tag at height z and its mirror image at −z give the same
+ranges, and near the anchors' plane the vertical is unobservable to first order (∂r/∂z = z/r). The mirror is
+resolved by bounding z ≥ `init_min_height_m` (the vehicle is above the anchors' plane); an optional height
+prior (the take-off pad height, `init_height_prior_m`) bounds the vertical uncertainty on the ground, and the
+vertical σ is capped at `init_position_sigma_max_m`. Roll and pitch come from levelling the mean specific
+force; when the vehicle is at rest the mean gyro is the gyro bias and the accelerometer bias along gravity is
+|f̄| − g, while the horizontal accelerometer bias is indistinguishable from tilt (the initial covariance
+carries that correlation). Yaw is the operator's known take-off heading (`initial_yaw_rad`, σ
+`initial_yaw_sigma_rad`): UWB ranges plus an IMU observe yaw only under horizontal acceleration, and
+magnetometers fail near a steel turbine tower (the paper's lesson), so none is used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import expm
+from scipy.optimize import least_squares
+
+from aerial_common.config import spec
+from aerial_common.frames import rotation_from_rpy
+from flightsim.imu import ImuConfig
+from flightsim.interfaces import ImuSample, NavEstimate, RangeMeasurement
+
+F64 = NDArray[np.float64]
+
+# Error-state slices.
+P_, V_, TH_, BG_, BA_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+N_CORE = 15
+# Nominal-state layout: p(3) v(3) R(9, row-major) bg(3) ba(3) [br(n)].
+_XP, _XV, _XR, _XBG, _XBA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21)
+_NX_CORE = 21
+
+
+class NotInitialisedError(RuntimeError):
+    """The estimator has not yet had enough IMU samples and ranges to initialise."""
+
+
+@dataclass(frozen=True)
+class EskfConfig:
+    # IMU noise model (mirror of ImuConfig; see `with_imu_noise`).
+    imu_rate_hz: float = spec(100.0, lo=1.0, hi=2000.0, doc="nominal IMU rate (sizes the buffer)")
+    gyro_noise_density: float = spec(3.394e-4, lo=0.0, hi=1.0, doc="rad/s/√Hz")
+    gyro_bias_random_walk: float = spec(3.8785e-5, lo=0.0, hi=1.0, doc="rad/s²/√Hz")
+    accel_noise_density: float = spec(4.0e-3, lo=0.0, hi=10.0, doc="m/s²/√Hz")
+    accel_bias_random_walk: float = spec(6.0e-3, lo=0.0, hi=10.0, doc="m/s³/√Hz")
+    gyro_turn_on_bias_sigma: float = spec(0.0087, lo=0.0, hi=1.0, doc="initial b_g σ when not at rest")
+    accel_turn_on_bias_sigma: float = spec(0.196, lo=0.0, hi=10.0, doc="initial horizontal b_a σ")
+    gravity_mps2: float = spec(9.81, lo=9.7, hi=9.9)
+    process_noise_scale: float = spec(1.0, lo=0.1, hi=100.0, doc="multiplies all IMU noise PSDs")
+    discretisation: Literal["series", "van_loan"] = spec("series", doc="van_loan: exact, slow reference")
+    # Ranges.
+    range_sigma_m: float | None = spec(None, lo=0.001, hi=10.0, doc="None: use each range's sigma_m")
+    gate_sigma: float = spec(3.5, lo=1.0, hi=100.0, doc="innovation gate, in σ of the innovation")
+    recovery_window: int = spec(20, lo=0, hi=10000, doc="ranges looked back on; 0 disables recovery")
+    recovery_reject_fraction: float = spec(0.6, lo=0.1, hi=1.0, doc="rejected share that inflates P")
+    estimate_range_biases: bool = spec(False, doc="augment the state with one range bias per anchor")
+    range_bias_sigma_m: float = spec(0.05, lo=0.0, hi=5.0, doc="initial σ of each range bias")
+    range_bias_random_walk: float = spec(1e-4, lo=0.0, hi=1.0, doc="m/√s")
+    # Delays.
+    handle_delay: bool = spec(True, doc="False: fuse every range as if measured now (for comparison)")
+    buffer_s: float = spec(0.5, lo=0.02, hi=10.0, doc="how far back a delayed range can be fused")
+    # Initialisation.
+    init_min_imu_samples: int = spec(50, lo=1, hi=10000)
+    init_window_s: float = spec(1.0, lo=0.05, hi=30.0, doc="ranges used for multilateration")
+    init_min_anchors: int = spec(4, lo=3, hi=64)
+    init_min_ranges: int = spec(8, lo=3, hi=10000)
+    init_min_height_m: float = spec(0.0, lo=-1000.0, hi=1000.0, doc="z bound that excludes the mirror")
+    init_height_prior_m: float | None = spec(None, lo=-1000.0, hi=1000.0, doc="take-off height prior")
+    init_height_prior_sigma_m: float = spec(0.3, lo=0.001, hi=100.0)
+    init_position_sigma_max_m: float = spec(3.0, lo=0.01, hi=1000.0, doc="cap on the initial σ")
+    init_inlier_sigma: float = spec(3.0, lo=1.0, hi=100.0, doc="normalised residual of an init inlier")
+    init_max_residual_sigma: float = spec(2.0, lo=0.5, hi=100.0, doc="RMS normalised inlier residual")
+    initial_yaw_rad: float = spec(0.0, lo=-7.0, hi=7.0, doc="operator's known take-off heading")
+    initial_yaw_sigma_rad: float = spec(0.0873, lo=1e-4, hi=3.2)
+    init_velocity_sigma_mps: float = spec(0.05, lo=1e-4, hi=100.0, doc="when at rest")
+    init_moving_velocity_sigma_mps: float = spec(
+        0.1, lo=1e-3, hi=100.0, doc="added to the fitted velocity's σ when not at rest"
+    )
+    init_moving_tilt_sigma_rad: float = spec(
+        0.1, lo=1e-4, hi=1.0, doc="levelling σ when not at rest (unknown acceleration ≈ g·σ)"
+    )
+    static_gyro_std_radps: float = spec(0.02, lo=0.0, hi=10.0, doc="at rest if the gyro std is below")
+    static_accel_std_mps2: float = spec(0.25, lo=0.0, hi=50.0, doc="at rest if the accel std is below")
+    static_gyro_mean_radps: float = spec(0.05, lo=0.0, hi=10.0, doc="at rest only if |mean gyro| is below")
+    init_min_inlier_fraction: float = spec(0.5, lo=0.0, hi=1.0, doc="share of window ranges that must fit")
+    init_max_speed_mps: float = spec(30.0, lo=0.1, hi=1000.0, doc="reject a fitted speed above")
+    record_nis: bool = spec(True, doc="keep (t, anchor, NIS, accepted) of every range")
+
+    @property
+    def gate_chi2(self) -> float:
+        return self.gate_sigma**2
+
+
+def with_imu_noise(cfg: EskfConfig, imu: ImuConfig) -> EskfConfig:
+    """`cfg` with its IMU noise figures taken from the sensor's configuration."""
+    from dataclasses import replace
+
+    return replace(
+        cfg,
+        imu_rate_hz=imu.rate_hz,
+        gyro_noise_density=imu.gyro_noise_density,
+        gyro_bias_random_walk=imu.gyro_bias_random_walk,
+        accel_noise_density=imu.accel_noise_density,
+        accel_bias_random_walk=imu.accel_bias_random_walk,
+        gyro_turn_on_bias_sigma=imu.gyro_turn_on_bias_sigma,
+        accel_turn_on_bias_sigma=imu.accel_turn_on_bias_sigma,
+        gravity_mps2=imu.gravity_mps2,
+    )
+
+
+@dataclass
+class EskfStats:
+    propagations: int = 0
+    accepted: int = 0
+    rejected: int = 0  # by the innovation gate
+    stale: int = 0  # older than the buffer
+    gate_recoveries: int = 0
+    init_ranges: int = 0
+    repropagated_steps: int = 0
+    nis: list[tuple[float, int, float, bool]] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------- small math
+def exp_so3(x: float, y: float, z: float) -> F64:
+    """Rodrigues' formula for Exp([x, y, z]) — written out because scipy's Rotation costs ~30 µs a call."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
+            [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
+            [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
+def _skew(x: float, y: float, z: float) -> F64:
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def discretise_series(f: F64, q: F64, dt: float) -> tuple[F64, F64]:
+    """(Φ, Q_d) for δẋ = F δx + w, E[w wᵀ] = diag(q) δ(t): second-order series (see module docstring)."""
+    n = len(q)
+    eye = _EYE.get(n)
+    if eye is None:
+        eye = _EYE[n] = np.eye(n)
+    a = f * dt
+    a2 = np.dot(a, a)  # F² dt²
+    phi = a2 * 0.5
+    phi += a
+    phi += eye
+    fq = f * q  # F · diag(q)
+    qd = np.dot(fq, f.T)
+    qd *= dt**3 / 3.0
+    sym = fq + fq.T
+    sym *= 0.5 * dt * dt
+    qd += sym
+    f2q = a2 * q  # F² diag(q) dt²
+    sym = f2q + f2q.T
+    sym *= dt / 6.0
+    qd += sym
+    qd += eye * (q * dt)
+    return phi, qd
+
+
+_EYE: dict[int, F64] = {}
+
+
+def discretise_van_loan(f: F64, q: F64, dt: float) -> tuple[F64, F64]:
+    """Exact (Φ, Q_d) for constant F over dt by Van Loan's matrix exponential (reference, slow)."""
+    n = len(q)
+    m = np.zeros((2 * n, 2 * n))
+    m[:n, :n] = -f
+    m[:n, n:] = np.diag(q)
+    m[n:, n:] = f.T
+    e = expm(m * dt)
+    phi = e[n:, n:].T
+    qd = phi @ e[:n, n:]
+    return phi, 0.5 * (qd + qd.T)
+
+
+# --------------------------------------------------------------------------------------------- the filter
+class Eskf:
+    """Error-state EKF fusing IMU samples and UWB ranges. Implements flightsim.interfaces.Estimator.
+
+    `anchors_m` must be the coordinates the ranging uses (`UwbConfig.anchors_m`). `initial_yaw_rad`
+    overrides the configured take-off heading (per agent).
+    """
+
+    def __init__(self, cfg: EskfConfig, anchors_m: ArrayLike, initial_yaw_rad: float | None = None) -> None:
+        self.cfg = cfg
+        self._anchors = np.asarray(anchors_m, dtype=float).reshape(-1, 3)
+        self._n_anchor = len(self._anchors)
+        self._aug = cfg.estimate_range_biases
+        self._ne = N_CORE + (self._n_anchor if self._aug else 0)
+        self._nx = _NX_CORE + (self._n_anchor if self._aug else 0)
+        self._yaw0 = cfg.initial_yaw_rad if initial_yaw_rad is None else float(initial_yaw_rad)
+        self._g = np.array([0.0, 0.0, -cfg.gravity_mps2])
+        self.stats = EskfStats()
+        # |innovation| of each recent range, −1 for an accepted one.
+        self._recent: deque[float] = deque(maxlen=max(cfg.recovery_window, 1))
+
+        n = self._ne
+        s = cfg.process_noise_scale
+        q = np.zeros(n)
+        q[V_] = s * cfg.accel_noise_density**2
+        q[TH_] = s * cfg.gyro_noise_density**2
+        q[BG_] = s * cfg.gyro_bias_random_walk**2
+        q[BA_] = s * cfg.accel_bias_random_walk**2
+        if self._aug:
+            q[N_CORE:] = cfg.range_bias_random_walk**2
+        self._q = q
+        self._discretise = discretise_van_loan if cfg.discretisation == "van_loan" else discretise_series
+        # F's constant blocks are set once; the attitude-dependent ones each step.
+        self._f = np.zeros((n, n))
+        self._f[P_, V_] = np.eye(3)
+        self._f[TH_, BG_] = -np.eye(3)
+
+        # Ring buffer indexed by a monotonic step counter k (slot k % size).
+        size = max(int(math.ceil(cfg.buffer_s * cfg.imu_rate_hz)) + 2, 4)
+        self._size = size
+        self._t = np.zeros(size)
+        self._x = np.zeros((size, self._nx))
+        self._p = np.zeros((size, n, n))
+        self._gyro = np.zeros((size, 3))
+        self._acc = np.zeros((size, 3))
+        self._head = -1  # k of the newest entry
+        self._oldest = 0
+        self._dirty = None  # smallest k whose entry must be re-propagated, or None
+
+        self._init_imu: deque[ImuSample] = deque(maxlen=max(cfg.init_min_imu_samples, 1) * 4)
+        self._init_ranges: deque[RangeMeasurement] = deque(maxlen=2000)
+        self._init_new_range = False
+
+    # ------------------------------------------------------------------------------------------ interface
+    @property
+    def is_initialised(self) -> bool:
+        return self._head >= 0
+
+    @property
+    def rejected_count(self) -> int:
+        return self.stats.rejected
+
+    def nis_history(self) -> F64:
+        """(N, 4) array of (t, anchor_id, NIS, accepted) for every range the gate saw."""
+        if not self.stats.nis:
+            return np.zeros((0, 4))
+        return np.asarray(self.stats.nis, dtype=float)
+
+    def propagate(self, imu: ImuSample) -> None:
+        if not self.is_initialised:
+            self._init_imu.append(imu)
+            if self._init_new_range:  # a least-squares try only when a range has come in since the last
+                self._try_initialise()
+            return
+        self._ensure(self._head)
+        src = self._head
+        if imu.t <= self._t[src % self._size]:
+            return  # duplicate or out-of-order sample: nothing to integrate
+        dst = src + 1
+        d = dst % self._size
+        self._gyro[d] = imu.gyro_radps
+        self._acc[d] = imu.accel_mps2
+        self._t[d] = imu.t
+        self._step(src, dst)
+        self._head = dst
+        self._oldest = max(self._oldest, dst - self._size + 1)
+        self.stats.propagations += 1
+
+    def update_range(self, meas: RangeMeasurement) -> bool:
+        """Fuse one range at its measurement time. False when gated out (or older than the buffer)."""
+        if not self.is_initialised:
+            if meas.range_m > 0.0 and 0 <= meas.anchor_id < self._n_anchor:
+                self._init_ranges.append(meas)
+                self.stats.init_ranges += 1
+                self._init_new_range = True
+                self._try_initialise()
+                return True
+            return False
+        if not 0 <= meas.anchor_id < self._n_anchor:
+            return False
+        if self.cfg.handle_delay:
+            k = self._find(meas.t)
+            if k is None:
+                self.stats.stale += 1
+                return False
+            self._ensure(k)
+            dt_extra = meas.t - self._t[k % self._size]
+        else:
+            k = self._head
+            self._ensure(k)
+            dt_extra = 0.0
+        return self._fuse_range(k, meas, dt_extra)
+
+    def estimate(self) -> NavEstimate:
+        if not self.is_initialised:
+            raise NotInitialisedError("the estimator has not initialised yet (needs IMU samples and ranges)")
+        self._ensure(self._head)
+        s = self._head % self._size
+        x = self._x[s]
+        return NavEstimate(
+            t=float(self._t[s]),
+            position_m=x[_XP].copy(),
+            velocity_mps=x[_XV].copy(),
+            world_from_body=x[_XR].reshape(3, 3).copy(),
+            gyro_bias_radps=x[_XBG].copy(),
+            accel_bias_mps2=x[_XBA].copy(),
+            covariance=self._p[s, :N_CORE, :N_CORE].copy(),
+        )
+
+    def range_biases_m(self) -> F64:
+        """Estimated per-anchor range biases (zeros when the state is not augmented)."""
+        if not self._aug or not self.is_initialised:
+            return np.zeros(self._n_anchor)
+        self._ensure(self._head)
+        return self._x[self._head % self._size, _NX_CORE:].copy()
+
+    def full_covariance(self) -> F64:
+        """The whole error-state covariance, range biases included."""
+        if not self.is_initialised:
+            raise NotInitialisedError("the estimator has not initialised yet")
+        self._ensure(self._head)
+        return self._p[self._head % self._size].copy()
+
+    # ------------------------------------------------------------------------------------ propagation
+    def _step(self, src: int, dst: int) -> None:
+        """Entry dst from entry src and the IMU samples stored in both."""
+        size = self._size
+        s, d = src % size, dst % size
+        dt = float(self._t[d] - self._t[s])
+        x = self._x[s]
+        r = x[_XR].reshape(3, 3)
+        bg = x[_XBG]
+        ba = x[_XBA]
+        w = 0.5 * (self._gyro[s] + self._gyro[d]) - bg
+        a0 = self._acc[s] - ba
+        a1 = self._acc[d] - ba
+        wx, wy, wz = w.tolist()
+        r1 = r @ exp_so3(wx * dt, wy * dt, wz * dt)
+        aw0 = r @ a0 + self._g
+        aw1 = r1 @ a1 + self._g
+        xn = self._x[d]
+        xn[:] = x
+        v = x[_XV]
+        xn[_XV] = v + (0.5 * dt) * (aw0 + aw1)
+        # Position for a linearly varying acceleration over the interval.
+        xn[_XP] = x[_XP] + dt * v + (dt * dt / 6.0) * (2.0 * aw0 + aw1)
+        xn[_XR] = r1.ravel()
+
+        am = 0.5 * (a0 + a1)
+        f = self._f
+        f[V_, TH_] = -(r @ _skew(*am.tolist()))
+        f[V_, BA_] = -r
+        f[TH_, TH_] = -_skew(wx, wy, wz)
+        phi, qd = self._discretise(f, self._q, dt)
+        pn = phi @ self._p[s] @ phi.T
+        pn += qd
+        self._p[d] = pn
+        if dst % 256 == 0:  # keep R orthonormal against round-off (one Newton step of the polar factor)
+            r1 = 1.5 * r1 - 0.5 * r1 @ r1.T @ r1
+            xn[_XR] = r1.ravel()
+            self._p[d] = 0.5 * (pn + pn.T)
+
+    def _ensure(self, k: int) -> None:
+        """Re-propagate buffer entries up to k after a correction further back."""
+        if self._dirty is None or self._dirty > k:
+            return
+        for j in range(self._dirty, k + 1):
+            self._step(j - 1, j)
+            self.stats.repropagated_steps += 1
+        self._dirty = k + 1 if k < self._head else None
+
+    def _find(self, t: float) -> int | None:
+        """Newest buffer entry at or before t (the newest one for t in the future)."""
+        k = self._head
+        ts = self._t
+        size = self._size
+        while k >= self._oldest:
+            if ts[k % size] <= t + 1e-9:
+                return k
+            k -= 1
+        return None
+
+    # ---------------------------------------------------------------------------------------- update
+    def _fuse_range(self, k: int, meas: RangeMeasurement, dt_extra: float) -> bool:
+        cfg = self.cfg
+        s = k % self._size
+        x = self._x[s]
+        p_cov = self._p[s]
+        j = meas.anchor_id
+        e = x[_XP] + dt_extra * x[_XV] - self._anchors[j]
+        dist = math.sqrt(float(e @ e))
+        if dist < 1e-6:
+            return False
+        u = e / dist
+        pred = dist + (x[_NX_CORE + j] if self._aug else 0.0)
+        # P Hᵀ with H = [uᵀ, Δt uᵀ, 0, 0, 0, (1 at the anchor's bias)] — only a few non-zeros.
+        pht = p_cov[:, P_] @ u
+        if dt_extra != 0.0:
+            pht += dt_extra * (p_cov[:, V_] @ u)
+        if self._aug:
+            pht += p_cov[:, N_CORE + j]
+        hph = float(u @ pht[P_])
+        if dt_extra != 0.0:
+            hph += dt_extra * float(u @ pht[V_])
+        if self._aug:
+            hph += float(pht[N_CORE + j])
+        sigma = cfg.range_sigma_m if cfg.range_sigma_m is not None else meas.sigma_m
+        s_inn = hph + sigma * sigma
+        nu = meas.range_m - pred
+        nis = nu * nu / s_inn
+        accepted = nis <= cfg.gate_chi2
+        if cfg.record_nis:
+            self.stats.nis.append((meas.t, j, nis, accepted))
+        if cfg.recovery_window:
+            self._recent.append(abs(nu) if not accepted else -1.0)
+        if not accepted:
+            self.stats.rejected += 1
+            recent = self._recent
+            n_rej = sum(1 for a in recent if a >= 0.0)
+            if (
+                cfg.recovery_window
+                and len(recent) == recent.maxlen
+                and n_rej > cfg.recovery_reject_fraction * len(recent)
+            ):
+                # Most ranges, from several anchors, disagree with the filter: the filter is the culprit.
+                # Widen position by the typical rejected innovation (and velocity by that per second) so
+                # the next ranges pass the gate and pull it back.
+                miss = float(np.median([a for a in recent if a >= 0.0]))
+                idx = np.arange(6)
+                p_cov[idx, idx] += miss * miss
+                recent.clear()
+                self.stats.gate_recoveries += 1
+                self._mark_dirty(k)
+            return False
+        self.stats.accepted += 1
+
+        gain = pht / s_inn
+        dx = gain * nu
+        # outer(pht, pht)/S rather than outer(K, pht): bit-exactly symmetric, so no symmetrising needed.
+        p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
+        # Inject the error state into the nominal state (p,v and bg,ba are adjacent in both layouts).
+        x[0:6] += dx[0:6]
+        x[15:21] += dx[9:15]
+        if self._aug:
+            x[_NX_CORE:] += dx[N_CORE:]
+        tx, ty, tz = dx[TH_].tolist()
+        x[_XR] = (x[_XR].reshape(3, 3) @ exp_so3(tx, ty, tz)).ravel()
+        if tx * tx + ty * ty + tz * tz > 1e-8:
+            # Reset Jacobian G = I − [δθ/2]x of the attitude error; below 1e-4 rad it changes P by < 1e-4
+            # relative, which is not worth two matrix products per range.
+            g = np.eye(3) - 0.5 * _skew(tx, ty, tz)
+            p_cov[TH_, :] = g @ p_cov[TH_, :]
+            p_cov[:, TH_] = p_cov[:, TH_] @ g.T
+            self._p[s] = 0.5 * (p_cov + p_cov.T)
+        self._mark_dirty(k)
+        return True
+
+    def _mark_dirty(self, k: int) -> None:
+        if k < self._head:
+            self._dirty = k + 1 if self._dirty is None else min(self._dirty, k + 1)
+
+    # ------------------------------------------------------------------------------------ initialisation
+    def _try_initialise(self) -> None:
+        cfg = self.cfg
+        self._init_new_range = False
+        if len(self._init_imu) < cfg.init_min_imu_samples or not self._init_ranges:
+            return
+        t_last = self._init_ranges[-1].t
+        ranges = [m for m in self._init_ranges if m.t >= t_last - cfg.init_window_s]
+        if len(ranges) < cfg.init_min_ranges or len({m.anchor_id for m in ranges}) < cfg.init_min_anchors:
+            return
+        t_ref = float(self._init_imu[-1].t)
+        gyro = np.array([s.gyro_radps for s in self._init_imu])
+        acc = np.array([s.accel_mps2 for s in self._init_imu])
+        # The IMU cannot tell rest from uniform straight flight, and in a steady turn it is quiet too (only
+        # the mean rate gives that away), so a quiet IMU makes "at rest" the hypothesis the ranges must pass.
+        imu_quiet = (
+            float(np.max(gyro.std(axis=0))) <= cfg.static_gyro_std_radps
+            and float(np.max(acc.std(axis=0))) <= cfg.static_accel_std_mps2
+            and float(np.linalg.norm(gyro.mean(axis=0))) <= cfg.static_gyro_mean_radps
+        )
+        fix = self._multilaterate(ranges, t_ref, fit_velocity=False) if imu_quiet else None
+        static = fix is not None
+        if fix is None:
+            # Moving: a constant-velocity fit, over a full window (6 unknowns) and from 4 or more anchors.
+            if t_last - ranges[0].t < 0.8 * cfg.init_window_s:
+                return
+            fix = self._multilaterate(ranges, t_ref, fit_velocity=True)
+            if fix is None or float(np.linalg.norm(fix[0][3:])) > cfg.init_max_speed_mps:
+                return
+        self._start(fix[0], fix[1], gyro, acc, static)
+        self._init_ranges.clear()
+        self._init_imu.clear()
+
+    def _multilaterate(
+        self, ranges: list[RangeMeasurement], t_ref: float, fit_velocity: bool
+    ) -> tuple[F64, F64] | None:
+        """Robust least-squares fix at t_ref: (position[, velocity]) and its covariance, or None."""
+        cfg = self.cfg
+        anchors = self._anchors[[m.anchor_id for m in ranges]]
+        z_obs = np.array([m.range_m for m in ranges])
+        sig = np.array([cfg.range_sigma_m or m.sigma_m for m in ranges])
+        dts = np.array([m.t - t_ref for m in ranges])[:, None]
+        prior = cfg.init_height_prior_m
+        n_par = 6 if fit_velocity else 3
+
+        def positions(x: F64) -> F64:
+            return x[:3] + dts * x[3:] if fit_velocity else np.broadcast_to(x[:3], anchors.shape)
+
+        def residuals(x: F64) -> F64:
+            res = (np.linalg.norm(positions(x) - anchors, axis=1) - z_obs) / sig
+            if prior is not None:
+                res = np.append(res, (x[2] - prior) / cfg.init_height_prior_sigma_m)
+            return res
+
+        def jacobian(x: F64) -> F64:
+            diff = positions(x) - anchors
+            u = diff / (np.linalg.norm(diff, axis=1, keepdims=True) * sig[:, None])
+            jac = np.hstack([u, u * dts]) if fit_velocity else u
+            if prior is not None:
+                row = np.zeros(n_par)
+                row[2] = 1.0 / cfg.init_height_prior_sigma_m
+                jac = np.vstack([jac, row])
+            return jac
+
+        centre = self._anchors.mean(axis=0)
+        x0 = np.zeros(n_par)
+        x0[:3] = centre[0], centre[1], max(cfg.init_min_height_m + 1.0, prior if prior is not None else 0.0)
+        lower = np.full(n_par, -np.inf)
+        lower[2] = cfg.init_min_height_m  # the anchors' mirror image below their plane is excluded
+        upper = np.full(n_par, np.inf)
+        # Robust first (soft-L1 so NLOS ranges and outliers do not drag the fix), then an ordinary fit on
+        # the inliers: that one's Jacobian gives the covariance the filter starts from.
+        sol = least_squares(residuals, x0, jac=jacobian, bounds=(lower, upper), loss="soft_l1", f_scale=3.0)
+        if not sol.success:
+            return None
+        keep = np.abs(residuals(sol.x)[: len(z_obs)]) <= cfg.init_inlier_sigma
+        n_keep = np.count_nonzero(keep)
+        if (
+            n_keep < cfg.init_min_ranges
+            or n_keep < cfg.init_min_inlier_fraction * len(keep)
+            or len(np.unique(anchors[keep], axis=0)) < (4 if fit_velocity else 3)
+        ):
+            return None
+        anchors, z_obs, sig, dts = anchors[keep], z_obs[keep], sig[keep], dts[keep]
+        sol = least_squares(residuals, sol.x, jac=jacobian, bounds=(lower, upper))
+        res = residuals(sol.x)[: len(z_obs)]
+        if not sol.success or math.sqrt(float(np.mean(res**2))) > cfg.init_max_residual_sigma:
+            return None
+        jtj = sol.jac.T @ sol.jac
+        # Near the anchors' plane JᵀJ is close to singular in z: invert on its eigenbasis with a cap.
+        evals, evecs = np.linalg.eigh(jtj)
+        var = 1.0 / np.maximum(evals, 1.0 / cfg.init_position_sigma_max_m**2)
+        return sol.x.copy(), (evecs * var) @ evecs.T
+
+    def _start(self, fix: F64, fix_cov: F64, gyro: F64, acc: F64, static: bool) -> None:
+        cfg = self.cfg
+        last = self._init_imu[-1]
+        duration = max(float(last.t - self._init_imu[0].t), 1.0 / cfg.imu_rate_hz)
+        f_mean = acc.mean(axis=0)
+        g = cfg.gravity_mps2
+        up_b = f_mean / np.linalg.norm(f_mean)  # the site's up axis seen in the body frame
+        roll = math.atan2(up_b[1], up_b[2])
+        pitch = math.atan2(-up_b[0], math.hypot(up_b[1], up_b[2]))
+        r0 = rotation_from_rpy(roll, pitch, self._yaw0)
+
+        n = self._ne
+        p0 = np.zeros((n, n))
+        p0[P_, P_] = fix_cov[:3, :3]
+        bg0 = np.zeros(3)
+        v0 = np.zeros(3)
+        ba0 = np.zeros(3)
+        # Two unit vectors spanning the body-frame plane normal to up.
+        e1 = np.cross(up_b, [1.0, 0.0, 0.0] if abs(up_b[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        basis = np.column_stack([e1, np.cross(up_b, e1)])
+        if static:
+            bg0 = gyro.mean(axis=0)
+            ba0 = (np.linalg.norm(f_mean) - g) * up_b
+            p0[V_, V_] = cfg.init_velocity_sigma_mps**2 * np.eye(3)
+            p0[BG_, BG_] = (cfg.gyro_noise_density**2 / duration + 1e-4**2) * np.eye(3)
+            # A horizontal accel bias b⊥ tilts the levelled attitude by δθ = (up × b⊥)/g: fully correlated.
+            j_th = _skew(*up_b.tolist()) @ basis / g
+            sb2 = cfg.accel_turn_on_bias_sigma**2
+            p0[TH_, TH_] = sb2 * (j_th @ j_th.T)
+            p0[TH_, BA_] = sb2 * (j_th @ basis.T)
+            p0[BA_, TH_] = p0[TH_, BA_].T
+            par = cfg.accel_noise_density**2 / duration + 0.01**2
+            p0[BA_, BA_] = sb2 * (basis @ basis.T) + par * np.outer(up_b, up_b)
+        else:
+            v0 = fix[3:6]
+            p0[P_, V_] = fix_cov[:3, 3:]
+            p0[V_, P_] = fix_cov[3:, :3]
+            p0[V_, V_] = fix_cov[3:, 3:] + cfg.init_moving_velocity_sigma_mps**2 * np.eye(3)
+            p0[BG_, BG_] = cfg.gyro_turn_on_bias_sigma**2 * np.eye(3)
+            p0[BA_, BA_] = cfg.accel_turn_on_bias_sigma**2 * np.eye(3)
+            p0[TH_, TH_] = cfg.init_moving_tilt_sigma_rad**2 * (basis @ basis.T)
+        # Heading about the site's vertical: in the local error that is the axis up_b.
+        p0[TH_, TH_] += cfg.initial_yaw_sigma_rad**2 * np.outer(up_b, up_b) + 1e-8 * np.eye(3)
+        if self._aug:
+            p0[N_CORE:, N_CORE:] = cfg.range_bias_sigma_m**2 * np.eye(self._n_anchor)
+
+        x0 = np.zeros(self._nx)
+        x0[_XP] = fix[:3]
+        x0[_XV] = v0
+        x0[_XR] = r0.ravel()
+        x0[_XBG] = bg0
+        x0[_XBA] = ba0
+        self._head = 0
+        self._oldest = 0
+        self._t[0] = last.t
+        self._x[0] = x0
+        self._p[0] = p0
+        self._gyro[0] = last.gyro_radps
+        self._acc[0] = last.accel_mps2

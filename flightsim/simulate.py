@@ -1,0 +1,248 @@
+"""The closed loop: planner → MPC → attitude loop → hexacopter (+ wind) → IMU/UWB → error-state EKF → MPC.
+
+One plain loop over the IMU ticks (100 Hz). The position controller and the attitude loop fly on the
+estimator's output only (estimated pose, gyro minus estimated bias); ground truth is used only to drive the
+plant and sensors and to score. Each agent has its own stack and its own random stream (spawned from the
+mission seed), so a seed reproduces a mission bit for bit and adding an agent does not change the others.
+
+Units SI; site frame z up; body FLU.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightsim.attitude import AttitudeController
+from flightsim.eskf import Eskf, with_imu_noise
+from flightsim.imu import Imu
+from flightsim.interfaces import AttitudeCommand, BodyState, LogSink, NavEstimate, NullSink, WindField
+from flightsim.mission import MissionConfig
+from flightsim.mpc import LinearMpc
+from flightsim.planner import AgentPlan, MissionPlan, plan_mission
+from flightsim.structure import Structure, build_turbine
+from flightsim.uwb import UwbRanging
+from flightsim.vehicle import Hexacopter
+from flightsim.wind import make_wind
+
+F64 = NDArray[np.float64]
+
+# A frame hook receives (agent, t, true state, estimate) at the camera rate; the camera/log layer plugs in here.
+LAND_HEIGHT_M = 0.15  # touch-down detector: within this of the ground once the reference has ended
+
+FrameHook = Callable[[str, float, BodyState, NavEstimate], None]
+
+
+@dataclass
+class Track:
+    """Time series of one agent at the record rate (arrays built at the end)."""
+
+    t: list[float] = field(default_factory=list)
+    truth: list[F64] = field(default_factory=list)
+    estimate: list[F64] = field(default_factory=list)
+    reference: list[F64] = field(default_factory=list)
+    yaw_truth: list[float] = field(default_factory=list)
+    yaw_reference: list[float] = field(default_factory=list)
+    sigma_position: list[F64] = field(default_factory=list)
+    phase: list[str] = field(default_factory=list)  # "ground" | segment label of the plan
+
+    def arrays(self) -> dict[str, NDArray]:
+        return {
+            "t": np.asarray(self.t),
+            "truth": np.asarray(self.truth),
+            "estimate": np.asarray(self.estimate),
+            "reference": np.asarray(self.reference),
+            "yaw_truth": np.asarray(self.yaw_truth),
+            "yaw_reference": np.asarray(self.yaw_reference),
+            "sigma_position": np.asarray(self.sigma_position),
+            "phase": np.asarray(self.phase),
+        }
+
+
+@dataclass
+class AgentRun:
+    name: str
+    plan: AgentPlan
+    plant: Hexacopter
+    attitude: AttitudeController
+    mpc: LinearMpc
+    imu: Imu
+    uwb: UwbRanging
+    ekf: Eskf
+    wind: WindField  # each agent's own turbulence stream (one Dryden series per vehicle)
+    t_start: float | None = None  # sim time the reference starts (armed)
+    finished: bool = False
+    rotor_cmd: F64 = field(default_factory=lambda: np.zeros(6))
+    command: AttitudeCommand | None = None
+    track: Track = field(default_factory=Track)
+    nlos_ranges: int = 0
+    ranges: int = 0
+
+
+@dataclass
+class SimulationResult:
+    config: MissionConfig
+    structure: Structure
+    plan: MissionPlan
+    agents: list[AgentRun]
+    sim_time_s: float
+    wall_time_s: float
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_time_s / max(self.wall_time_s, 1e-9)
+
+
+def _initial_state(plan: AgentPlan) -> BodyState:
+    first = plan.reference.sample(0.0)
+    state = BodyState(t=0.0)
+    state.position_m = np.array([first.position_m[0], first.position_m[1], 0.0])
+    c, s = np.cos(first.yaw_rad), np.sin(first.yaw_rad)
+    state.world_from_body = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return state
+
+
+def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) -> list[AgentRun]:
+    root = np.random.default_rng(cfg.seed)
+    streams = root.spawn(len(plan.agents))
+    scene = structure.raycasting_scene if cfg.sim.nlos else None
+    agents = []
+    for agent_plan, rng in zip(plan.agents, streams):
+        imu_rng, uwb_rng, wind_rng = rng.spawn(3)
+        initial = _initial_state(agent_plan)
+        yaw0 = float(np.arctan2(initial.world_from_body[1, 0], initial.world_from_body[0, 0]))
+        agents.append(
+            AgentRun(
+                name=agent_plan.name,
+                plan=agent_plan,
+                plant=Hexacopter(cfg.vehicle, initial),
+                attitude=AttitudeController(cfg.attitude, cfg.vehicle),
+                mpc=LinearMpc(cfg.mpc, cfg.vehicle.total_mass_kg, cfg.vehicle.gravity_mps2,
+                              max_thrust_n=cfg.vehicle.max_thrust_n),
+                imu=Imu(cfg.imu, imu_rng),
+                uwb=UwbRanging(cfg.uwb, uwb_rng, scene=scene),
+                wind=make_wind(cfg.wind, wind_rng),
+                ekf=Eskf(with_imu_noise(cfg.estimator, cfg.imu), cfg.uwb.anchors_array_m, initial_yaw_rad=yaw0),
+            )
+        )
+    return agents
+
+
+class _ShiftedReference:
+    """The plan's reference on the simulation clock (it starts when the agent is armed)."""
+
+    def __init__(self, reference, t0: float) -> None:  # noqa: ANN001 - any Reference
+        self._ref = reference
+        self._t0 = t0
+
+    @property
+    def duration_s(self) -> float:
+        return self._ref.duration_s
+
+    def sample(self, t: float):  # noqa: ANN201
+        return self._ref.sample(t - self._t0)
+
+
+def simulate(
+    cfg: MissionConfig,
+    *,
+    sink: LogSink | None = None,
+    frame_hook: FrameHook | None = None,
+    frame_rate_hz: float = 0.0,
+    progress: Callable[[float, float], None] | None = None,
+    structure: Structure | None = None,
+    plan: MissionPlan | None = None,
+) -> SimulationResult:
+    """Fly the whole mission in closed loop. `sink` receives every sensor sample, estimate and true state."""
+    sink = sink or NullSink()
+    structure = structure or build_turbine(cfg.structure)
+    plan = plan or plan_mission(structure, cfg.planner)
+    agents = build_agents(cfg, structure, plan)
+
+    dt = cfg.imu.dt_s
+    record_every = max(int(round(1.0 / (cfg.sim.record_rate_hz * dt))), 1)
+    frame_every = max(int(round(1.0 / (frame_rate_hz * dt))), 1) if frame_rate_hz > 0 and frame_hook else 0
+    longest = max(a.plan.reference.duration_s for a in agents)
+    t_end_budget = cfg.sim.ground_init_s + longest + cfg.sim.settle_s + 60.0  # EKF init may delay arming
+    refs: dict[str, _ShiftedReference] = {}
+
+    wall0 = time.perf_counter()
+    k = 0
+    t = 0.0
+    while True:
+        t = k * dt
+        all_done = True
+        for a in agents:
+            if a.finished:
+                continue  # landed and disarmed: its log ends here
+            state = a.plant.state
+            imu = a.imu.measure(state)
+            a.ekf.propagate(imu)
+            sink.imu(a.name, imu)
+            for meas in a.uwb.measure(t, state.position_m):
+                a.ranges += 1
+                a.nlos_ranges += int(meas.nlos)
+                a.ekf.update_range(meas)
+                sink.uwb_range(a.name, meas)
+
+            if not a.ekf.is_initialised:
+                a.rotor_cmd = np.zeros(6)
+                all_done = False
+            else:
+                est = a.ekf.estimate()
+                if a.t_start is None and t >= cfg.sim.ground_init_s:
+                    a.t_start = t
+                    refs[a.name] = _ShiftedReference(a.plan.reference, t)
+                if a.t_start is not None and not a.finished:
+                    ref = refs[a.name]
+                    a.command = a.mpc.update(t, est, ref)
+                    gyro = imu.gyro_radps - est.gyro_bias_radps
+                    a.rotor_cmd = a.attitude.update(a.command, est.world_from_body, gyro)
+                    if t - a.t_start > ref.duration_s and (a.plant.on_ground or state.position_m[2] < LAND_HEIGHT_M):
+                        a.finished = True  # touch-down detected at the end of the reference: disarm
+                        a.rotor_cmd = np.zeros(6)
+                else:
+                    a.rotor_cmd = np.zeros(6)
+                if not a.finished:
+                    all_done = False
+                sink.estimate(a.name, est)
+                if k % record_every == 0:
+                    _record(a, t, state, est, refs.get(a.name))
+                if frame_every and k % frame_every == 0 and a.t_start is not None and not a.finished:
+                    frame_hook(a.name, t, state, est)
+            sink.truth(a.name, state)
+
+        for a in agents:
+            if not a.finished:
+                a.plant.step(dt, a.rotor_cmd, a.wind.velocity(t, a.plant.state.position_m))
+        k += 1
+        if progress and k % 100 == 0:
+            progress(t, cfg.sim.ground_init_s + longest)
+        if all(a.finished for a in agents):
+            break
+        if t > t_end_budget:
+            break
+    wall = time.perf_counter() - wall0
+    return SimulationResult(cfg, structure, plan, agents, sim_time_s=t, wall_time_s=wall)
+
+
+def _record(a: AgentRun, t: float, state: BodyState, est: NavEstimate, ref: _ShiftedReference | None) -> None:
+    tr = a.track
+    tr.t.append(t)
+    tr.truth.append(state.position_m.copy())
+    tr.estimate.append(est.position_m.copy())
+    tr.yaw_truth.append(float(np.arctan2(state.world_from_body[1, 0], state.world_from_body[0, 0])))
+    tr.sigma_position.append(np.sqrt(np.diag(est.covariance)[:3]))
+    if ref is None:
+        tr.reference.append(state.position_m.copy() * np.nan)
+        tr.yaw_reference.append(float("nan"))
+        tr.phase.append("ground")
+        return
+    p = ref.sample(t)
+    tr.reference.append(np.asarray(p.position_m, dtype=float).copy())
+    tr.yaw_reference.append(float(p.yaw_rad))
+    tr.phase.append(str(a.plan.label_at(t - a.t_start)) if a.t_start is not None else "ground")

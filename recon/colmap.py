@@ -1,0 +1,481 @@
+"""Thin wrappers over pycolmap 4.x — the only module in the project that imports pycolmap.
+
+Conventions are converted here and nowhere else:
+- Pixel centres: OpenCV puts the centre of pixel (0, 0) at (0, 0), COLMAP at (0.5, 0.5): cx, cy gain
+  +0.5 on the way in (`camera_from_opencv`).
+- Distortion: OpenCV (k1, k2, p1, p2[, k3]) maps onto COLMAP's OPENCV (no k3) or FULL_OPENCV model.
+- Poses: pycolmap gives `cam_from_world`; callers get 4x4 `world_from_cam` numpy arrays.
+- Pose priors are CARTESIAN camera centres in the site frame (metres) with a 3x3 covariance (m²), so
+  prior-weighted bundle adjustment leaves the model in the site frame, metric.
+
+COLMAP's glog output goes to a file: `colmap_log(path)` routes glog to stderr and points file
+descriptor 2 at the file for the duration (glog's own file sink appends a time stamp and pid to the
+name, so it cannot write a given path). Anything else the process writes to fd 2 meanwhile lands
+there too.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+__all__ = [
+    "CameraSpec",
+    "ImageSpec",
+    "SiftOptions",
+    "MapperOptions",
+    "Similarity",
+    "SparseModel",
+    "camera_from_opencv",
+    "self_calibration_camera",
+    "colmap_log",
+    "create_database",
+    "extract_sift",
+    "match_spatial",
+    "match_pairs",
+    "match_exhaustive",
+    "database_counts",
+    "incremental_map",
+    "read_model",
+]
+
+
+# --------------------------------------------------------------------------- cameras
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A COLMAP camera: model name, image size and parameters in COLMAP's convention."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+    has_prior_focal_length: bool = True
+
+
+def camera_from_opencv(K: F64, dist: F64, width: int, height: int) -> CameraSpec:
+    """COLMAP camera for OpenCV intrinsics K (pixel centres at integer coordinates) and distortion
+    (k1, k2, p1, p2[, k3]): PINHOLE without distortion, OPENCV, or FULL_OPENCV when k3 != 0."""
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    cx, cy = float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5
+    d = np.zeros(5)
+    d[: len(dist)] = dist
+    if not np.any(d):
+        return CameraSpec("PINHOLE", width, height, (fx, fy, cx, cy))
+    if d[4] == 0.0:
+        return CameraSpec("OPENCV", width, height, (fx, fy, cx, cy, *map(float, d[:4])))
+    return CameraSpec("FULL_OPENCV", width, height, (fx, fy, cx, cy, *map(float, d), 0.0, 0.0, 0.0))
+
+
+def self_calibration_camera(width: int, height: int, focal_factor: float = 1.2) -> CameraSpec:
+    """Uncalibrated start for self-calibration: SIMPLE_RADIAL, focal = factor x the longer side (the
+    COLMAP default guess), principal point at the image centre, no prior on the focal length."""
+    f = focal_factor * max(width, height)
+    return CameraSpec("SIMPLE_RADIAL", width, height, (f, width / 2.0, height / 2.0, 0.0), False)
+
+
+def opencv_K_from_camera(spec: CameraSpec) -> F64:
+    """OpenCV K of a COLMAP camera (inverse of the +0.5 shift)."""
+    cam = _camera(spec)
+    K = np.asarray(cam.calibration_matrix(), dtype=float).copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def _camera(spec: CameraSpec) -> pycolmap.Camera:
+    cam = pycolmap.Camera(model=spec.model, width=spec.width, height=spec.height, params=list(spec.params))
+    cam.has_prior_focal_length = spec.has_prior_focal_length
+    return cam
+
+
+def _spec(cam: pycolmap.Camera) -> CameraSpec:
+    return CameraSpec(
+        cam.model.name,
+        int(cam.width),
+        int(cam.height),
+        tuple(map(float, cam.params)),
+        cam.has_prior_focal_length,
+    )
+
+
+# --------------------------------------------------------------------------- logging
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path | None) -> Iterator[None]:
+    """Send COLMAP's log (glog) to `path` (appending) while the block runs; None leaves it alone."""
+    if path is None:
+        yield
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    log = pycolmap.logging
+    saved_flags = (log.logtostderr, log.minloglevel)
+    sys.stderr.flush()
+    saved_fd = os.dup(2)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        log.logtostderr = True
+        log.minloglevel = 0
+        os.dup2(fd, 2)
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved_fd, 2)
+        os.close(saved_fd)
+        os.close(fd)
+        log.logtostderr, log.minloglevel = saved_flags
+
+
+# --------------------------------------------------------------------------- database
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """An image to put in the database: its name under the image directory, the index of its camera in
+    the camera list, and an optional position prior (camera centre, site frame, m; covariance m²)."""
+
+    name: str
+    camera_index: int
+    prior_position_m: F64 | None = None
+    prior_covariance_m2: F64 | None = None
+
+
+def create_database(
+    db_path: Path, cameras: Sequence[CameraSpec], images: Sequence[ImageSpec]
+) -> dict[str, int]:
+    """A fresh COLMAP 4.x database with one trivial rig per camera, one trivial frame per image and the
+    position priors. Returns image name -> image id. Feature extraction later fills these images
+    (it finds them by name and keeps their cameras)."""
+    db_path = Path(db_path)
+    db_path.unlink(missing_ok=True)
+    ids: dict[str, int] = {}
+    with pycolmap.Database.open(db_path) as db:
+        cams, rig_ids = [], []
+        for spec in cameras:
+            cam = _camera(spec)
+            cam.camera_id = db.write_camera(cam)
+            rig = pycolmap.Rig()
+            rig.add_ref_sensor(cam.sensor_id)
+            cams.append(cam)
+            rig_ids.append(db.write_rig(rig))
+        for spec in images:
+            cam = cams[spec.camera_index]
+            image = pycolmap.Image(name=spec.name, camera_id=cam.camera_id)
+            image.image_id = db.write_image(image)
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_ids[spec.camera_index]
+            frame.add_data_id(image.data_id)
+            db.write_frame(frame)
+            if spec.prior_position_m is not None:
+                cov = spec.prior_covariance_m2 if spec.prior_covariance_m2 is not None else np.eye(3)
+                db.write_pose_prior(
+                    pycolmap.PosePrior(
+                        corr_data_id=image.data_id,
+                        position=np.asarray(spec.prior_position_m, dtype=float),
+                        position_covariance=np.asarray(cov, dtype=float),
+                        coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
+                    )
+                )
+            ids[spec.name] = int(image.image_id)
+    return ids
+
+
+def database_counts(db_path: Path) -> dict[str, int]:
+    with pycolmap.Database.open(Path(db_path)) as db:
+        return {
+            "images": int(db.num_images()),
+            "cameras": int(db.num_cameras()),
+            "pose_priors": int(db.num_pose_priors()),
+            "keypoints": int(db.num_keypoints()),
+            "matched_pairs": int(db.num_matched_image_pairs()),
+            "verified_pairs": int(db.num_verified_image_pairs()),
+        }
+
+
+def keypoint_counts(db_path: Path) -> dict[str, int]:
+    """Image name -> number of SIFT keypoints."""
+    with pycolmap.Database.open(Path(db_path)) as db:
+        return {im.name: int(db.num_keypoints_for_image(im.image_id)) for im in db.read_all_images()}
+
+
+# --------------------------------------------------------------------------- features and matching
+
+
+@dataclass(frozen=True)
+class SiftOptions:
+    num_threads: int = 2  # 0: all cores
+    max_num_features: int = 8192
+    peak_threshold: float = 0.02 / 3.0  # COLMAP's default
+    max_image_size: int = 0  # 0: full size
+
+
+def _threads(n: int) -> int:
+    return -1 if n <= 0 else n
+
+
+def extract_sift(db_path: Path, image_dir: Path, names: Sequence[str], opts: SiftOptions) -> None:
+    """CPU SIFT for the named images, which must already be in the database (`create_database`)."""
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = _threads(opts.num_threads)
+    eo.use_gpu = False
+    eo.max_image_size = opts.max_image_size if opts.max_image_size > 0 else -1
+    eo.sift.max_num_features = opts.max_num_features
+    eo.sift.peak_threshold = opts.peak_threshold
+    pycolmap.extract_features(
+        Path(db_path),
+        Path(image_dir),
+        image_names=list(names),
+        reader_options=pycolmap.ImageReaderOptions(),
+        extraction_options=eo,
+        device=pycolmap.Device.cpu,
+    )
+
+
+def _matching(num_threads: int) -> pycolmap.FeatureMatchingOptions:
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = _threads(num_threads)
+    mo.use_gpu = False
+    return mo
+
+
+def _verification(min_num_inliers: int) -> pycolmap.TwoViewGeometryOptions:
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.min_num_inliers = min_num_inliers
+    return vo
+
+
+def match_spatial(
+    db_path: Path, max_distance_m: float, max_num_neighbors: int, num_threads: int, min_num_inliers: int = 15
+) -> None:
+    """Match each image with its nearest neighbours by prior position, in 3-D (ignore_z False: a tower
+    mission stacks views vertically)."""
+    po = pycolmap.SpatialPairingOptions(
+        ignore_z=False, max_distance=float(max_distance_m), max_num_neighbors=int(max_num_neighbors)
+    )
+    po.num_threads = _threads(num_threads)
+    pycolmap.match_spatial(
+        Path(db_path),
+        matching_options=_matching(num_threads),
+        pairing_options=po,
+        verification_options=_verification(min_num_inliers),
+        device=pycolmap.Device.cpu,
+    )
+
+
+def match_pairs(
+    db_path: Path,
+    pairs: Sequence[tuple[str, str]],
+    pairs_path: Path,
+    num_threads: int,
+    min_num_inliers: int = 15,
+) -> None:
+    """Match an explicit list of image-name pairs (written to `pairs_path`). Pairs already matched in
+    the database are skipped by COLMAP, so this adds to an earlier matching pass."""
+    pairs_path = Path(pairs_path)
+    pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+    if not pairs:
+        return
+    pycolmap.match_image_pairs(
+        Path(db_path),
+        matching_options=_matching(num_threads),
+        pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
+        verification_options=_verification(min_num_inliers),
+        device=pycolmap.Device.cpu,
+    )
+
+
+def match_exhaustive(db_path: Path, num_threads: int, min_num_inliers: int = 15) -> None:
+    pycolmap.match_exhaustive(
+        Path(db_path),
+        matching_options=_matching(num_threads),
+        verification_options=_verification(min_num_inliers),
+        device=pycolmap.Device.cpu,
+    )
+
+
+# --------------------------------------------------------------------------- models
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """new_from_old: p_new = scale * rotation @ p_old + translation."""
+
+    scale: float
+    rotation: F64
+    translation: F64
+
+
+class SparseModel:
+    """A reconstruction (wraps pycolmap.Reconstruction); poses and points are plain numpy."""
+
+    def __init__(self, rec: pycolmap.Reconstruction) -> None:
+        self._rec = rec
+
+    @property
+    def num_registered(self) -> int:
+        return int(self._rec.num_reg_images())
+
+    @property
+    def num_points(self) -> int:
+        return int(self._rec.num_points3D())
+
+    @property
+    def mean_reprojection_error_px(self) -> float:
+        return float(self._rec.compute_mean_reprojection_error()) if self.num_points else float("nan")
+
+    @property
+    def mean_track_length(self) -> float:
+        return float(self._rec.compute_mean_track_length()) if self.num_points else float("nan")
+
+    def world_from_cam(self) -> dict[str, F64]:
+        """Image name -> 4x4 world_from_cam (OpenCV camera axes, which COLMAP shares) of registered images."""
+        out = {}
+        for image in self._rec.images.values():
+            if image.has_pose:
+                m = np.eye(4)
+                m[:3, :] = np.asarray(image.cam_from_world().inverse().matrix(), dtype=float)
+                out[image.name] = m
+        return out
+
+    def cameras(self) -> dict[str, CameraSpec]:
+        """Image name -> its (possibly refined) camera."""
+        return {im.name: _spec(self._rec.cameras[im.camera_id]) for im in self._rec.images.values()}
+
+    def points_xyz(self) -> F64:
+        if not self.num_points:
+            return np.zeros((0, 3))
+        return np.array([p.xyz for p in self._rec.points3D.values()], dtype=float)
+
+    def align_to_locations(
+        self, names: Sequence[str], xyz_m: F64, max_error_m: float, min_common_images: int = 3, seed: int = 0
+    ) -> Similarity | None:
+        """Robust similarity (LO-RANSAC on camera centres) taking this model onto `xyz_m` (site frame);
+        applied in place. None when fewer than `min_common_images` agree."""
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = float(max_error_m)  # must be > 0 (FACTS)
+        ro.random_seed = int(seed)
+        sim = pycolmap.align_reconstruction_to_locations(
+            self._rec, list(names), np.asarray(xyz_m, dtype=float), int(min_common_images), ro
+        )
+        if sim is None:
+            return None
+        self._rec.transform(sim)
+        m = np.asarray(sim.matrix(), dtype=float)
+        scale = float(sim.scale)
+        return Similarity(scale, m[:3, :3] / scale, m[:3, 3].copy())
+
+    def refine_with_priors(
+        self, db_path: Path, robust: bool, refine_intrinsics: bool, num_threads: int
+    ) -> dict[str, float | str]:
+        """One more global bundle adjustment of all registered images with the database's position
+        priors, run to convergence. The mapper's last adjustment leaves the model short of the
+        prior-weighted optimum in its gauge (7 similarity degrees of freedom that only the priors
+        fix); measured on the synthetic tower: camera-centre error 0.23 → 0.17 m with 0.3 m priors."""
+        with pycolmap.Database.open(Path(db_path)) as db:
+            priors = db.read_all_pose_priors()
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_principal_point = False
+        opts.refine_focal_length = True
+        opts.refine_extra_params = True
+        opts.print_summary = False
+        opts.ceres.solver_options.num_threads = _threads(num_threads)
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in self._rec.reg_image_ids():
+            config.add_image(image_id)
+        for camera_id, cam in self._rec.cameras.items():
+            if cam.has_prior_focal_length and not refine_intrinsics:
+                config.set_constant_cam_intrinsics(camera_id)
+        prior_opts = pycolmap.PosePriorBundleAdjustmentOptions()
+        if robust:
+            prior_opts.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        adjuster = pycolmap.create_pose_prior_bundle_adjuster(opts, prior_opts, config, priors, self._rec)
+        summary = adjuster.solve()
+        return {
+            "termination": str(summary.termination_type).split(".")[-1],
+            "usable": bool(summary.is_solution_usable()),
+        }
+
+    def write(self, model_dir: Path, text: bool = False) -> None:
+        """Binary model (cameras, images, points3D, rigs, frames .bin) into an existing directory, plus
+        the .txt files when `text`."""
+        self._rec.write(Path(model_dir))
+        if text:
+            self._rec.write_text(Path(model_dir))
+
+    def export_ply(self, path: Path) -> None:
+        self._rec.export_PLY(Path(path))
+
+
+def read_model(model_dir: Path) -> SparseModel:
+    return SparseModel(pycolmap.Reconstruction(Path(model_dir)))
+
+
+@dataclass(frozen=True)
+class MapperOptions:
+    use_prior_position: bool = True
+    robust_prior_loss: bool = True
+    refine_intrinsics: bool = False  # cameras without a prior focal length are always refined
+    num_threads: int = 2
+    seed: int = 0
+    min_num_matches: int = 15
+    min_model_size: int = 5
+    multiple_models: bool = True
+
+
+def incremental_map(
+    db_path: Path, image_dir: Path, scratch_dir: Path, opts: MapperOptions
+) -> list[SparseModel]:
+    """COLMAP's incremental mapper (prior-weighted BA when `use_prior_position`). Returns the models,
+    largest first. `scratch_dir` receives COLMAP's own output and is emptied first."""
+    scratch_dir = Path(scratch_dir)
+    shutil.rmtree(scratch_dir, ignore_errors=True)
+    scratch_dir.mkdir(parents=True)
+    po = pycolmap.IncrementalPipelineOptions()
+    po.use_prior_position = opts.use_prior_position
+    po.use_robust_loss_on_prior_position = opts.robust_prior_loss
+    po.min_num_matches = opts.min_num_matches
+    po.min_model_size = opts.min_model_size
+    po.multiple_models = opts.multiple_models
+    po.num_threads = _threads(opts.num_threads)
+    po.random_seed = opts.seed
+    po.extract_colors = True
+    refine = opts.refine_intrinsics
+    po.ba_refine_focal_length = refine
+    po.ba_refine_extra_params = refine
+    po.ba_refine_principal_point = False
+    po.mapper.abs_pose_refine_focal_length = refine
+    po.mapper.abs_pose_refine_extra_params = refine
+    po.mapper.num_threads = _threads(opts.num_threads)
+    po.mapper.random_seed = opts.seed
+    po.triangulation.random_seed = opts.seed
+    # COLMAP only refines the intrinsics of cameras flagged as lacking a prior focal length when the
+    # flags are on; for self-calibrated cameras turn them on (the calibrated ones stay constant below).
+    with pycolmap.Database.open(Path(db_path)) as db:
+        cams = db.read_all_cameras()
+    uncalibrated = [c.camera_id for c in cams if not c.has_prior_focal_length]
+    if uncalibrated and not refine:
+        po.ba_refine_focal_length = True
+        po.ba_refine_extra_params = True
+        po.mapper.abs_pose_refine_focal_length = True
+        po.mapper.abs_pose_refine_extra_params = True
+        constant = {c.camera_id for c in cams if c.has_prior_focal_length}
+        po.constant_cameras = constant
+        po.mapper.constant_cameras = constant
+    pycolmap.set_random_seed(opts.seed)
+    recs = pycolmap.incremental_mapping(Path(db_path), Path(image_dir), scratch_dir, options=po)
+    models = [SparseModel(r) for r in recs.values()]
+    return sorted(models, key=lambda m: m.num_registered, reverse=True)

@@ -1,0 +1,427 @@
+"""SfM stage: keyframes with UWB pose priors → a metric sparse model in the site frame.
+
+Steps (each timed): a COLMAP database with the known intrinsics (or a self-calibrating camera when a
+frame has no calibration) and the camera-centre priors with their covariance; CPU SIFT; spatial
+matching on the priors in 3-D plus sequential neighbours of each agent (or exhaustive matching, the
+plain baseline); incremental mapping with prior-weighted bundle adjustment. Cartesian priors put the
+model in the site frame (z up, metres, origin at anchor A1) without any alignment. With priors off
+the model is in an arbitrary frame and scale; it can then be brought onto the priors by a robust
+similarity (the baseline's path) or left as it is and reported as not metric.
+
+A last prior-weighted global bundle adjustment (run to convergence) follows the mapper, whose own
+final adjustment was found to stop short of the prior-weighted optimum in the gauge directions.
+
+Frames that the kept (largest) model does not register keep their prior pose with status
+"unregistered". Everything pycolmap-specific lives in recon/colmap.py; this module handles
+FrameRecords, configuration, artifacts and statistics.
+
+Artifacts in `work_dir`: database.db, model/ (COLMAP binary model, .txt on request), points.ply,
+sfm_stats.json; the model directory and files are written under temporary names, then renamed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from aerial_common.config import spec, to_dict
+from aerial_common.errors import InputFileError
+from recon import colmap
+from recon.frames import FrameRecord, atomic_write_text, image_name, rotation_difference_deg
+
+F64 = NDArray[np.float64]
+Georegistration = Literal["pose_priors", "sim3", "none"]
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    use_prior_position: bool = spec(
+        True, doc="prior-weighted bundle adjustment (model lands in the site frame)"
+    )
+    robust_prior_loss: bool = spec(True, doc="robust (Cauchy) loss on the position priors: UWB outliers")
+    prior_sigma_m: float = spec(
+        0.5, lo=0.001, hi=100.0, doc="camera-centre prior σ for frames without covariance"
+    )
+    prior_sigma_floor_m: float = spec(
+        0.02,
+        lo=0.0,
+        hi=10.0,
+        doc="smallest prior σ accepted from the estimator (filters can be over-confident)",
+    )
+    pairing: Literal["spatial", "exhaustive"] = spec("spatial", doc="spatial: pairs from the priors")
+    spatial_max_distance_m: float | None = spec(
+        None, lo=0.01, hi=1000.0, doc="radius of spatial pairing; None: derived from the keyframe spacing"
+    )
+    spatial_distance_factor: float = spec(
+        3.0,
+        lo=1.0,
+        hi=50.0,
+        doc="derived radius = factor x median nearest-keyframe spacing + prior noise margin",
+    )
+    spatial_max_neighbors: int = spec(20, lo=1, hi=1000)
+    sequential_overlap: int = spec(
+        3, lo=0, hi=100, doc="also match each keyframe with its next N of the same agent"
+    )
+    refine_intrinsics: bool = spec(False, doc="refine focal length and distortion of calibrated cameras too")
+    sift_max_num_features: int = spec(8192, lo=64, hi=65536)
+    sift_peak_threshold: float = spec(0.02 / 3.0, lo=1e-4, hi=0.1, doc="lower: more features on weak texture")
+    max_image_size_px: int = spec(0, lo=0, hi=20000, doc="downscale for SIFT above this size; 0: full size")
+    min_num_inliers: int = spec(15, lo=5, hi=1000, doc="verified inliers for an image pair to count")
+    min_model_size: int = spec(5, lo=2, hi=100000)
+    multiple_models: bool = spec(True, doc="let the mapper start new models; the largest is kept")
+    final_prior_ba: bool = spec(
+        True, doc="a last prior-weighted global BA to convergence (the mapper stops short of it)"
+    )
+    align_without_priors: bool = spec(
+        False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
+    )
+    align_max_error_m: float = spec(1.0, lo=0.001, hi=100.0, doc="inlier threshold of that alignment")
+    num_threads: int = spec(2, lo=0, hi=1024, doc="0: all cores")
+    seed: int = spec(0, lo=0, hi=2**31 - 1)
+    write_text_model: bool = spec(False, doc="also write cameras/images/points3D .txt")
+
+
+@dataclass(frozen=True)
+class SfmResult:
+    frames: list[FrameRecord]  # input order; status registered/unregistered, refined pose in the site frame
+    model_dir: Path | None  # None when nothing could be reconstructed
+    ply_path: Path | None
+    database_path: Path
+    stats_path: Path
+    georegistration: Georegistration
+    stats: dict[str, Any] = field(repr=False)
+
+    @property
+    def metric(self) -> bool:
+        """True when poses and points are in the site frame in metres."""
+        return self.georegistration != "none"
+
+    @property
+    def num_registered(self) -> int:
+        return sum(f.status == "registered" for f in self.frames)
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _check_inputs(frames: Sequence[FrameRecord], image_dir: Path) -> list[str]:
+    if not frames:
+        raise InputFileError("sfm: no frames given")
+    ids = [f.frame_id for f in frames]
+    if len(set(ids)) != len(ids):
+        dup = next(i for i in ids if ids.count(i) > 1)
+        raise InputFileError(f"sfm: frame id {dup!r} appears more than once")
+    names = [image_name(f) for f in frames]
+    for name in names:
+        if any(c.isspace() for c in name):
+            raise InputFileError(
+                f"sfm: image name {name!r} contains white space (COLMAP pair lists cannot hold it)"
+            )
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise InputFileError(f"{image_dir}: {len(missing)} keyframe image(s) missing, first {missing[0]!r}")
+    return names
+
+
+def _prior_covariance(frame: FrameRecord, cfg: SfmConfig) -> F64:
+    cov = (
+        frame.position_cov_prior if frame.position_cov_prior is not None else np.eye(3) * cfg.prior_sigma_m**2
+    )
+    cov = 0.5 * (cov + cov.T)
+    w, v = np.linalg.eigh(cov)
+    w = np.maximum(w, cfg.prior_sigma_floor_m**2)
+    return (v * w) @ v.T
+
+
+def _cameras(frames: Sequence[FrameRecord]) -> tuple[list[colmap.CameraSpec], list[int]]:
+    """One COLMAP camera per distinct calibration; frames without K get one self-calibrated camera per
+    agent and image size (each agent flies one physical camera)."""
+    specs: list[colmap.CameraSpec] = []
+    index: dict[Any, int] = {}
+    per_frame = []
+    for f in frames:
+        if f.K is None:
+            key: Any = ("uncalibrated", f.agent, f.width, f.height)
+            make = lambda f=f: colmap.self_calibration_camera(f.width, f.height)  # noqa: E731
+        else:
+            key = ("calibrated", f.width, f.height, f.K.tobytes(), f.dist.tobytes())
+            make = lambda f=f: colmap.camera_from_opencv(f.K, f.dist, f.width, f.height)  # noqa: E731
+        if key not in index:
+            index[key] = len(specs)
+            specs.append(make())
+        per_frame.append(index[key])
+    return specs, per_frame
+
+
+def spatial_radius_m(centres_m: F64, sigmas_m: F64, cfg: SfmConfig) -> float:
+    """Spatial pairing radius: the configured one, or factor x the median nearest-neighbour spacing of
+    the prior camera centres plus a margin for the prior noise (two σ of a difference of two priors)."""
+    if cfg.spatial_max_distance_m is not None:
+        return float(cfg.spatial_max_distance_m)
+    if len(centres_m) < 2:
+        return 1.0
+    d, _ = cKDTree(centres_m).query(centres_m, k=2)
+    spacing = float(np.median(d[:, 1]))
+    return cfg.spatial_distance_factor * max(spacing, 1e-3) + 2.0 * math.sqrt(2.0) * float(
+        np.median(sigmas_m)
+    )
+
+
+def sequential_pairs(
+    frames: Sequence[FrameRecord], names: Sequence[str], overlap: int
+) -> list[tuple[str, str]]:
+    """Each frame with the next `overlap` frames of the same agent, in time order."""
+    by_agent: dict[str, list[tuple[float, str]]] = defaultdict(list)
+    for f, n in zip(frames, names):
+        by_agent[f.agent].append((f.t_s, n))
+    pairs = []
+    for seq in by_agent.values():
+        seq.sort()
+        for i in range(len(seq)):
+            for k in range(1, overlap + 1):
+                if i + k < len(seq):
+                    pairs.append((seq[i][1], seq[i + k][1]))
+    return pairs
+
+
+# --------------------------------------------------------------------------- artifacts
+
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    old = final.with_name(f".{final.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_model(model: colmap.SparseModel, work_dir: Path, text: bool) -> tuple[Path, Path]:
+    model_dir, ply = work_dir / "model", work_dir / "points.ply"
+    tmp = work_dir / ".model.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    model.write(tmp, text=text)
+    ply_tmp = work_dir / ".points.ply.tmp"
+    model.export_ply(ply_tmp)
+    _replace_dir(tmp, model_dir)
+    os.replace(ply_tmp, ply)
+    return model_dir, ply
+
+
+def _summary(values: Sequence[float]) -> dict[str, float]:
+    if not values:
+        return {"median": float("nan"), "max": float("nan")}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "max": float(np.max(a))}
+
+
+def _json_ready(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _json_ready(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, np.generic):
+        return _json_ready(x.item())
+    return x
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def run_sfm(
+    frames: Sequence[FrameRecord], image_dir: Path, work_dir: Path, cfg: SfmConfig, log_path: Path | None
+) -> SfmResult:
+    """Reconstruct the keyframes `frames` whose images are `image_dir / image_name(frame)`. COLMAP's
+    log goes to `log_path` (appended). Reruns start from scratch in `work_dir`."""
+    image_dir, work_dir = Path(image_dir), Path(work_dir)
+    names = _check_inputs(frames, image_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    db_path = work_dir / "database.db"
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+
+    def lap(step: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        timings[step] = t1 - t0
+        return t1
+
+    centres = np.array([f.centre_prior_m for f in frames])
+    covs = [_prior_covariance(f, cfg) for f in frames]
+    sigmas = np.array([math.sqrt(float(np.trace(c)) / 3.0) for c in covs])
+    cam_specs, cam_index = _cameras(frames)
+    images = [colmap.ImageSpec(n, ci, c, cov) for n, ci, c, cov in zip(names, cam_index, centres, covs)]
+    pairing: dict[str, Any] = {"mode": cfg.pairing}
+    with colmap.colmap_log(log_path):
+        t = time.perf_counter()
+        colmap.create_database(db_path, cam_specs, images)
+        t = lap("database", t)
+        colmap.extract_sift(
+            db_path,
+            image_dir,
+            names,
+            colmap.SiftOptions(
+                cfg.num_threads, cfg.sift_max_num_features, cfg.sift_peak_threshold, cfg.max_image_size_px
+            ),
+        )
+        t = lap("extract", t)
+        if cfg.pairing == "exhaustive":
+            colmap.match_exhaustive(db_path, cfg.num_threads, cfg.min_num_inliers)
+            t = lap("match", t)
+            pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
+        else:
+            radius = spatial_radius_m(centres, sigmas, cfg)
+            colmap.match_spatial(
+                db_path, radius, cfg.spatial_max_neighbors, cfg.num_threads, cfg.min_num_inliers
+            )
+            t = lap("match_spatial", t)
+            pairing["spatial_radius_m"] = radius
+            pairing["spatial_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
+            seq = sequential_pairs(frames, names, cfg.sequential_overlap)
+            colmap.match_pairs(
+                db_path, seq, work_dir / "sequential_pairs.txt", cfg.num_threads, cfg.min_num_inliers
+            )
+            t = lap("match_sequential", t)
+            pairing["sequential_pairs_listed"] = len(seq)
+            pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
+        counts = colmap.database_counts(db_path)
+        pairing["verified_pairs"] = counts["verified_pairs"]
+        models = colmap.incremental_map(
+            db_path,
+            image_dir,
+            work_dir / ".mapper",
+            colmap.MapperOptions(
+                use_prior_position=cfg.use_prior_position,
+                robust_prior_loss=cfg.robust_prior_loss,
+                refine_intrinsics=cfg.refine_intrinsics,
+                num_threads=cfg.num_threads,
+                seed=cfg.seed,
+                min_num_matches=cfg.min_num_inliers,
+                min_model_size=cfg.min_model_size,
+                multiple_models=cfg.multiple_models,
+            ),
+        )
+        t = lap("mapping", t)
+        georeg: Georegistration = "none"
+        alignment: dict[str, Any] | None = None
+        final_ba: dict[str, Any] | None = None
+        model = models[0] if models else None
+        if model is not None:
+            if cfg.use_prior_position:
+                georeg = "pose_priors"
+                if cfg.final_prior_ba:
+                    final_ba = model.refine_with_priors(
+                        db_path, cfg.robust_prior_loss, cfg.refine_intrinsics, cfg.num_threads
+                    )
+                    t = lap("final_ba", t)
+            elif cfg.align_without_priors:
+                posed = model.world_from_cam()
+                reg = [i for i, n in enumerate(names) if n in posed]
+                sim = model.align_to_locations(
+                    [names[i] for i in reg], centres[reg], cfg.align_max_error_m, seed=cfg.seed
+                )
+                if sim is not None:
+                    georeg = "sim3"
+                    alignment = {"scale": sim.scale, "translation_m": sim.translation.tolist()}
+                t = lap("align", t)
+            model_dir, ply = _write_model(model, work_dir, cfg.write_text_model)
+            t = lap("write", t)
+        else:
+            model_dir = ply = None
+    shutil.rmtree(work_dir / ".mapper", ignore_errors=True)
+    timings["total"] = time.perf_counter() - t_start
+
+    posed = model.world_from_cam() if model is not None else {}
+    out_frames, d_pos, d_rot = [], [], []
+    for f, n in zip(frames, names):
+        if n in posed:
+            refined = posed[n] if georeg != "none" else None
+            out_frames.append(f.replace(status="registered", world_from_cam_refined=refined))
+            if refined is not None:
+                d_pos.append(float(np.linalg.norm(refined[:3, 3] - f.centre_prior_m)))
+                d_rot.append(rotation_difference_deg(f.world_from_cam_prior, refined))
+        else:
+            out_frames.append(f.replace(status="unregistered", world_from_cam_refined=None))
+
+    stats: dict[str, Any] = {
+        "frames": len(frames),
+        "registered": len(posed),
+        "unregistered": len(frames) - len(posed),
+        "georegistration": georeg,
+        "metric": georeg != "none",
+        "alignment": alignment,
+        "final_ba": final_ba,
+        "cameras": [{"model": c.model, "width": c.width, "height": c.height} for c in cam_specs],
+        "keypoints": counts["keypoints"],
+        "pairing": pairing,
+        "models": [{"registered": m.num_registered, "points": m.num_points} for m in models],
+        "points": model.num_points if model else 0,
+        "mean_reprojection_error_px": model.mean_reprojection_error_px if model else float("nan"),
+        "mean_track_length": model.mean_track_length if model else float("nan"),
+        "refined_minus_prior": {"position_m": _summary(d_pos), "rotation_deg": _summary(d_rot)},
+        "timings_s": timings,
+        "config": to_dict(cfg),
+    }
+    stats_path = work_dir / "sfm_stats.json"
+    atomic_write_text(stats_path, json.dumps(_json_ready(stats), indent=2) + "\n")
+    return SfmResult(out_frames, model_dir, ply, db_path, stats_path, georeg, stats)
+
+
+# --------------------------------------------------------------------------- scoring against ground truth
+
+
+@dataclass(frozen=True)
+class PoseErrors:
+    n: int
+    centre_rmse_m: float
+    centre_median_m: float
+    centre_max_m: float
+    rotation_median_deg: float
+    rotation_max_deg: float
+
+
+def pose_errors(
+    frames: Sequence[FrameRecord],
+    world_from_cam_true: Mapping[str, F64],
+    which: Literal["refined", "prior"],
+    frame_ids: Sequence[str] | None = None,
+) -> PoseErrors:
+    """Camera-centre and rotation errors of the refined poses (frames that have one) or of the priors,
+    against the true `world_from_cam` per frame id (restricted to `frame_ids` when given)."""
+    keep = set(frame_ids) if frame_ids is not None else None
+    dc, dr = [], []
+    for f in frames:
+        if f.frame_id not in world_from_cam_true or (keep is not None and f.frame_id not in keep):
+            continue
+        pose = f.world_from_cam_refined if which == "refined" else f.world_from_cam_prior
+        if pose is None:
+            continue
+        truth = np.asarray(world_from_cam_true[f.frame_id], dtype=float)
+        dc.append(float(np.linalg.norm(pose[:3, 3] - truth[:3, 3])))
+        dr.append(rotation_difference_deg(truth, pose))
+    if not dc:
+        nan = float("nan")
+        return PoseErrors(0, nan, nan, nan, nan, nan)
+    c = np.asarray(dc)
+    return PoseErrors(
+        n=len(dc),
+        centre_rmse_m=float(np.sqrt(np.mean(c**2))),
+        centre_median_m=float(np.median(c)),
+        centre_max_m=float(np.max(c)),
+        rotation_median_deg=float(np.median(dr)),
+        rotation_max_deg=float(np.max(dr)),
+    )

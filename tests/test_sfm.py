@@ -1,0 +1,212 @@
+"""SfM with UWB pose priors on rendered images with known poses: registration, accuracy against ground
+truth versus the priors, the site frame without alignment, a featureless frame, the no-prior path,
+self-calibration; plus the frames table and the pycolmap seam conventions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from aerial_common.config import from_dict
+from aerial_common.errors import ConfigError, InputFileError
+from recon import colmap
+from recon.frames import (
+    FrameRecord,
+    frames_to_csv,
+    read_frames_csv,
+    read_frames_json,
+    write_frames_csv,
+    write_frames_json,
+)
+from recon.sfm import SfmConfig, pose_errors, run_sfm, sequential_pairs, spatial_radius_m
+from tests.synthetic_scene import TOWER_XY_M, perturb_pose, render_dataset
+
+FAST = dict(sift_max_num_features=1500, num_threads=2, seed=0)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory):
+    root = tmp_path_factory.mktemp("sfm")
+    rng = np.random.default_rng(3)
+    ds = render_dataset(root / "images", rng, n=28, agents=2, prior_sigma_m=0.3)
+    # A featureless white frame (camera pointing at fog, say) with a prior like any other.
+    truth = dict(ds.world_from_cam_true)
+    truth["agent2/white"] = truth[ds.frames[-1].frame_id]
+    white = ds.frames[-1].replace(
+        frame_id="agent2/white",
+        t_s=ds.frames[-1].t_s + 0.5,
+        image_path="agent2/white.png",
+        world_from_cam_prior=perturb_pose(truth["agent2/white"], rng, 0.3, 2.0),
+    )
+    cv2.imwrite(str(root / "images" / "agent2" / "white.png"), np.full((240, 320, 3), 255, np.uint8))
+    return root, ds, [*ds.frames, white], truth
+
+
+@pytest.fixture(scope="module")
+def prior_run(scene):
+    root, ds, frames, _ = scene
+    return run_sfm(frames, ds.image_dir, root / "run_priors", SfmConfig(**FAST), root / "colmap.log")
+
+
+def test_priors_register_and_beat_the_priors(scene, prior_run) -> None:
+    _, ds, frames, truth = scene
+    res = prior_run
+    textured = [f.frame_id for f in ds.frames]
+    registered = [f for f in res.frames if f.status == "registered"]
+    assert len([f for f in registered if f.frame_id in textured]) >= 0.9 * len(textured)
+    assert res.georegistration == "pose_priors" and res.metric
+    ref = pose_errors(res.frames, truth, "refined")
+    pri = pose_errors(res.frames, truth, "prior", frame_ids=[f.frame_id for f in registered])
+    # Priors are 0.3 m per axis; the refined centres are markedly closer to the truth.
+    assert ref.centre_median_m <= 0.5 * pri.centre_median_m
+    assert ref.centre_rmse_m <= 0.5 * pri.centre_rmse_m
+    assert ref.rotation_median_deg < pri.rotation_median_deg
+    assert res.stats["mean_reprojection_error_px"] < 1.0
+    assert res.stats["points"] > 1000 and res.stats["mean_track_length"] > 2.5
+
+
+def test_model_is_in_the_site_frame_without_alignment(scene, prior_run) -> None:
+    """The model's points lie on the true tower surface, in site coordinates, as mapped."""
+    res = prior_run
+    xyz = colmap.read_model(res.model_dir).points_xyz()
+    r = np.hypot(xyz[:, 0] - TOWER_XY_M[0], xyz[:, 1] - TOWER_XY_M[1])
+    # Tolerances are those of the gauge the priors fix (about 0.1 m here); an arbitrary frame would
+    # be metres off.
+    tower = xyz[(r < 2.0) & (xyz[:, 2] > 0.3) & (xyz[:, 2] < 8.0)]
+    assert len(tower) > 200
+    # Algebraic circle fit of the tower section: centre and radius (true: 1.2 m at site xy 13.0, 1.5).
+    a = np.column_stack([tower[:, 0], tower[:, 1], np.ones(len(tower))])
+    sol = np.linalg.lstsq(a, tower[:, 0] ** 2 + tower[:, 1] ** 2, rcond=None)[0]
+    centre = sol[:2] / 2.0
+    radius = np.sqrt(sol[2] + centre @ centre)
+    assert np.linalg.norm(centre - TOWER_XY_M) < 0.15 and abs(radius - 1.2) < 0.05
+    box = (xyz[:, 0] > TOWER_XY_M[0] + 2.0) & (xyz[:, 1] < TOWER_XY_M[1] - 1.2)
+    ground = (r > 2.5) & (r < 12.0) & ~box & (np.abs(xyz[:, 2]) < 0.5)
+    assert ground.sum() > 100 and abs(np.median(xyz[ground, 2])) < 0.1  # the ground is z = 0
+
+
+def test_artifacts_and_stats(prior_run) -> None:
+    res = prior_run
+    assert {p.name for p in res.model_dir.iterdir()} >= {"cameras.bin", "images.bin", "points3D.bin"}
+    assert res.ply_path.stat().st_size > 1000 and res.ply_path.read_bytes().startswith(b"ply")
+    stats = json.loads(res.stats_path.read_text())
+    assert stats["registered"] == res.num_registered and stats["georegistration"] == "pose_priors"
+    assert set(stats["timings_s"]) >= {"extract", "match_spatial", "match_sequential", "mapping", "total"}
+    assert stats["pairing"]["spatial_pairs"] > 0 and stats["pairing"]["verified_pairs"] > 0
+    assert stats["refined_minus_prior"]["position_m"]["median"] > 0.1  # the priors were 0.3 m off
+    assert not list(res.model_dir.parent.glob(".*tmp*"))
+
+
+def test_featureless_frame_stays_unregistered_with_its_prior(scene, prior_run) -> None:
+    _, _, frames, _ = scene
+    white = next(f for f in prior_run.frames if f.frame_id == "agent2/white")
+    assert white.status == "unregistered" and white.world_from_cam_refined is None
+    original = next(f for f in frames if f.frame_id == "agent2/white")
+    np.testing.assert_array_equal(white.world_from_cam, original.world_from_cam_prior)
+
+
+def test_without_priors_the_model_is_not_metric(scene) -> None:
+    root, ds, frames, truth = scene
+    subset = frames[:16]
+    cfg = SfmConfig(**FAST, use_prior_position=False)
+    res = run_sfm(subset, ds.image_dir, root / "run_free", cfg, None)
+    assert res.model_dir is not None and res.model_dir.is_dir()
+    assert res.num_registered >= 14 and res.georegistration == "none" and not res.metric
+    assert all(f.world_from_cam_refined is None for f in res.frames)  # no site-frame pose to give
+    # The same with a similarity onto the priors afterwards (the plain-COLMAP baseline path).
+    aligned = run_sfm(
+        subset,
+        ds.image_dir,
+        root / "run_sim3",
+        SfmConfig(**FAST, use_prior_position=False, align_without_priors=True),
+        None,
+    )
+    assert aligned.georegistration == "sim3" and aligned.metric
+    assert pose_errors(aligned.frames, truth, "refined").centre_median_m < 0.5
+
+
+def test_self_calibration_without_intrinsics(scene) -> None:
+    root, ds, frames, truth = scene
+    subset = [f.replace(K=None) for f in ds.frames[:16]]
+    res = run_sfm(subset, ds.image_dir, root / "run_selfcal", SfmConfig(**FAST), None)
+    assert res.num_registered >= 14
+    cams = set(colmap.read_model(res.model_dir).cameras().values())
+    assert len(cams) == 2  # one per agent: each flies its own camera
+    for cam in cams:
+        assert cam.model == "SIMPLE_RADIAL"
+        # Started from COLMAP's guess (1.2 x 320 px = 384 px), the focal length was found.
+        assert cam.params[0] == pytest.approx(ds.K[0, 0], rel=0.03)
+    assert pose_errors(res.frames, truth, "refined").centre_median_m < 0.3
+
+
+def test_missing_image_is_an_input_error(scene, tmp_path: Path) -> None:
+    _, ds, frames, _ = scene
+    bad = frames[0].replace(frame_id="agent1/ghost", image_path="agent1/ghost.png")
+    with pytest.raises(InputFileError, match="ghost"):
+        run_sfm([*frames[:3], bad], ds.image_dir, tmp_path, SfmConfig(), None)
+    with pytest.raises(InputFileError, match="more than once"):
+        run_sfm([frames[0], frames[0]], ds.image_dir, tmp_path, SfmConfig(), None)
+
+
+# --------------------------------------------------------------------------- no COLMAP run needed
+
+
+def test_pairing_helpers() -> None:
+    centres = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    cfg = SfmConfig(spatial_distance_factor=3.0)
+    assert spatial_radius_m(centres, np.full(4, 0.1), cfg) == pytest.approx(3.0 + 2 * np.sqrt(2) * 0.1)
+    assert spatial_radius_m(centres, np.full(4, 0.1), SfmConfig(spatial_max_distance_m=7.0)) == 7.0
+    base = FrameRecord("a/0", "a", 0.0, "a/0.png", 10, 10, np.eye(3), np.zeros(4), np.eye(4))
+    frames = [
+        base.replace(frame_id=f"{ag}/{i}", agent=ag, t_s=float(t))
+        for ag, i, t in [("a", 0, 2), ("b", 0, 0), ("a", 1, 0), ("b", 1, 1), ("a", 2, 1)]
+    ]
+    names = [f.frame_id for f in frames]
+    # Time order within each agent, never across agents.
+    assert sequential_pairs(frames, names, 1) == [("a/1", "a/2"), ("a/2", "a/0"), ("b/0", "b/1")]
+    assert len(sequential_pairs(frames, names, 5)) == 3 + 1
+
+
+def test_opencv_to_colmap_camera_seam() -> None:
+    K = np.array([[500.0, 0, 319.5], [0, 502.0, 239.5], [0, 0, 1]])
+    cam = colmap.camera_from_opencv(K, np.zeros(4), 640, 480)
+    assert cam.model == "PINHOLE" and cam.params == (500.0, 502.0, 320.0, 240.0)
+    cam = colmap.camera_from_opencv(K, np.array([0.1, -0.05, 1e-3, 2e-3]), 640, 480)
+    assert cam.model == "OPENCV" and cam.params[4:] == (0.1, -0.05, 1e-3, 2e-3)
+    cam = colmap.camera_from_opencv(K, np.array([0.1, -0.05, 0, 0, 0.01]), 640, 480)
+    assert cam.model == "FULL_OPENCV" and cam.params[8] == 0.01
+    np.testing.assert_allclose(colmap.opencv_K_from_camera(cam), K)
+
+
+def test_sfm_config_ranges() -> None:
+    assert from_dict({"pairing": "exhaustive"}, SfmConfig).pairing == "exhaustive"
+    with pytest.raises(ConfigError, match="pairing"):
+        from_dict({"pairing": "vocab"}, SfmConfig)
+    with pytest.raises(ConfigError, match="prior_sigma_m"):
+        from_dict({"prior_sigma_m": 0.0}, SfmConfig)
+
+
+def test_frames_table_round_trip(tmp_path: Path, scene, prior_run) -> None:
+    frames = prior_run.frames
+    write_frames_json(tmp_path / "frames.json", frames)
+    assert read_frames_json(tmp_path / "frames.json") == frames
+    write_frames_csv(tmp_path / "frames.csv", frames)
+    back = read_frames_csv(tmp_path / "frames.csv")
+    assert [f.frame_id for f in back] == [f.frame_id for f in frames]
+    for a, b in zip(frames, back):
+        assert a.status == b.status and a.t_s == b.t_s
+        np.testing.assert_allclose(b.world_from_cam_prior, a.world_from_cam_prior, atol=1e-12)
+        if a.world_from_cam_refined is None:
+            assert b.world_from_cam_refined is None
+        else:
+            np.testing.assert_allclose(b.world_from_cam_refined, a.world_from_cam_refined, atol=1e-12)
+        np.testing.assert_allclose(b.K, a.K)
+    header = frames_to_csv(frames[:1]).splitlines()[0].split(",")
+    assert header[:4] == ["frame_id", "agent", "t_s", "status"] and "refined_qw" in header
+    (tmp_path / "bad.json").write_text('{"version": 99, "frames": []}')
+    with pytest.raises(InputFileError, match="version"):
+        read_frames_json(tmp_path / "bad.json")
