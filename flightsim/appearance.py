@@ -63,32 +63,36 @@ DIRT_TINT = np.array([0.80, 0.72, 0.60], dtype=np.float32)  # multiplicative col
 def value_noise(
     shape: tuple[int, int], cell_px: tuple[float, float], rng: np.random.Generator, wrap_x: bool = False
 ) -> F32:
-    """Smooth zero-mean random field of unit std with features of about `cell_px` = (rows, cols) texels.
+    """Smooth, isotropic zero-mean random field of unit std with features of about `cell_px` = (rows,
+    cols) texels: Gaussian-filtered white noise (no lattice artefacts, unlike interpolated value noise).
 
-    A coarse Gaussian grid is upsampled bicubically by an integer factor; with `wrap_x` the grid is
-    periodic in x and the width a multiple of the cell, so the field tiles seamlessly (θ wraps at 2π).
-    """
+    It is synthesised at a reduced resolution (a cell spans ≥ 4 texels there) and upsampled bicubically;
+    with `wrap_x` it is periodic in x (θ around a tower, tiled maps)."""
     h, w = shape
-    ch = max(1, int(round(cell_px[0])))
-    cw = max(1, int(round(cell_px[1])))
-    if ch == 1 and cw == 1:
-        return rng.standard_normal((h, w), dtype=np.float32)
-    pad = 2
-    gh = -(-h // ch) + 2 * pad
-    if wrap_x:
-        gw_core = max(1, int(round(w / cw)))
-        while w % gw_core:
-            gw_core -= 1
-        cw = w // gw_core
-        core = rng.standard_normal((gh, gw_core), dtype=np.float32)
-        grid = np.pad(core, ((0, 0), (pad, pad)), mode="wrap")
-    else:
-        grid = rng.standard_normal((gh, -(-w // cw) + 2 * pad), dtype=np.float32)
-    up = cv2.resize(grid, (grid.shape[1] * cw, gh * ch), interpolation=cv2.INTER_CUBIC)
-    out = up[pad * ch : pad * ch + h, pad * cw : pad * cw + w]
-    std = float(out[:: max(1, h // 256), :: max(1, w // 256)].std()) or 1.0
-    out *= np.float32(1.0 / std)
-    return out
+    fr = _reduction(cell_px[0], h)
+    fc = _reduction(cell_px[1], w)
+    sh, sw = h // fr, w // fc
+    sig_r = max(0.4 * cell_px[0] / fr, 0.3)
+    sig_c = max(0.4 * cell_px[1] / fc, 0.3)
+    pr, pc = int(math.ceil(3 * sig_r)) + 1, int(math.ceil(3 * sig_c)) + 1
+    white = rng.standard_normal((sh, sw), dtype=np.float32)
+    padded = np.pad(white, ((0, 0), (pc, pc)), mode="wrap" if wrap_x else "reflect")
+    padded = np.pad(padded, ((pr, pr), (0, 0)), mode="reflect")
+    field = cv2.GaussianBlur(padded, (0, 0), sigmaX=sig_c, sigmaY=sig_r, borderType=cv2.BORDER_REFLECT)
+    field = field[pr : pr + sh, pc : pc + sw]
+    std = float(field.std()) or 1.0
+    field = field * np.float32(1.0 / std)
+    if fr == 1 and fc == 1:
+        return field
+    return upsample(field, (fr, fc), wrap_x)
+
+
+def _reduction(cell: float, size: int) -> int:
+    """Largest power-of-two factor dividing `size` that keeps a cell ≥ 4 texels."""
+    f = 1
+    while cell / (2 * f) >= 4 and size % (2 * f) == 0:
+        f *= 2
+    return f
 
 
 def white_noise(shape: tuple[int, int], rng: np.random.Generator) -> F32:
@@ -107,37 +111,33 @@ def fractal_noise(
     wrap_x: bool = False,
     persistence: float = 0.6,
 ) -> F32:
-    """Sum of `octaves` value-noise fields, each half the feature size and `persistence` the amplitude
-    of the last; normalised to unit std. Synthesised at the coarsest resolution that still resolves the
-    finest octave (≥ 4 texels per cell), then upsampled once: the cost is about one full-size resize."""
-    finest = min(cell_px) * 0.5 ** (octaves - 1)
-    f = 1
-    while finest / (2 * f) >= 4 and shape[0] % (2 * f) == 0 and shape[1] % (2 * f) == 0:
-        f *= 2
-    small = (shape[0] // f, shape[1] // f)
+    """Sum of `octaves` noise fields, each half the feature size and `persistence` the amplitude of the
+    last; normalised to unit std. Summed at the coarsest resolution that resolves the finest octave,
+    then upsampled once: the cost is about one full-size resize."""
+    scale_last = 0.5 ** (octaves - 1)
+    fr = _reduction(cell_px[0] * scale_last, shape[0])
+    fc = _reduction(cell_px[1] * scale_last, shape[1])
+    small = (shape[0] // fr, shape[1] // fc)
     acc = np.zeros(small, dtype=np.float32)
     amp, total = 1.0, 0.0
     for k in range(octaves):
-        scale = 0.5**k / f
-        cells = (max(1.0, cell_px[0] * scale), max(1.0, cell_px[1] * scale))
+        cells = (max(1.0, cell_px[0] * 0.5**k / fr), max(1.0, cell_px[1] * 0.5**k / fc))
         cv2.scaleAdd(value_noise(small, cells, rng, wrap_x), amp, acc, dst=acc)
         total += amp**2
         amp *= persistence
     acc *= np.float32(1.0 / math.sqrt(total))
-    return upsample(acc, f, wrap_x) if f > 1 else acc
+    return upsample(acc, (fr, fc), wrap_x) if fr * fc > 1 else acc
 
 
-def upsample(img: F32, factor: int, wrap_x: bool) -> F32:
-    """Bicubic upsampling by an integer factor; periodic in x if `wrap_x` (no seam at the wrap)."""
+def upsample(img: F32, factor: tuple[int, int], wrap_x: bool) -> F32:
+    """Bicubic upsampling by integer (row, column) factors; periodic in x if `wrap_x` (no seam)."""
+    fr, fc = factor
     pad = 2
-    if wrap_x:
-        src = np.pad(img, ((0, 0), (pad, pad)), mode="wrap")
-    else:
-        src = np.pad(img, ((0, 0), (pad, pad)), mode="edge")
+    src = np.pad(img, ((0, 0), (pad, pad)), mode="wrap" if wrap_x else "edge")
     src = np.pad(src, ((pad, pad), (0, 0)), mode="edge")
-    up = cv2.resize(src, (src.shape[1] * factor, src.shape[0] * factor), interpolation=cv2.INTER_CUBIC)
-    h, w = img.shape[0] * factor, img.shape[1] * factor
-    return up[pad * factor : pad * factor + h, pad * factor : pad * factor + w]  # a view: no copy
+    up = cv2.resize(src, (src.shape[1] * fc, src.shape[0] * fr), interpolation=cv2.INTER_CUBIC)
+    h, w = img.shape[0] * fr, img.shape[1] * fc
+    return up[pad * fr : pad * fr + h, pad * fc : pad * fc + w]  # a view: no copy
 
 
 def to_u8(lum: F32, colour: NDArray[np.float32], tint: F32 | None = None, tint_rgb=None) -> U8:
@@ -511,6 +511,11 @@ def paint_ground_variation(
     track = np.clip((1.8 - np.abs(gy + 0.5 * edge)) / 0.3, 0.0, 1.0) * np.clip((-gx) / 2.0, 0.0, 1.0)
     track *= np.clip((reach + gx) / (0.2 * reach), 0.0, 1.0)  # fades out before the map's edge
     out[..., 1] = cv2.convertScaleAbs(np.maximum(pad, track), alpha=255.0)
+    # Fade to neutral (brightness 1, no gravel, no hue) towards the edge: samples beyond the map
+    # replicate its border, which must not smear into stripes.
+    ramp = np.clip((0.5 * extent_m - np.maximum(np.abs(gx), np.abs(gy))) / (0.1 * extent_m), 0.0, 1.0)
+    for ch in (0, 2):
+        out[..., ch] = cv2.convertScaleAbs(128.0 + (out[..., ch].astype(np.float32) - 128.0) * ramp)
     return out
 
 

@@ -127,6 +127,11 @@ class EskfConfig:
     static_gyro_mean_radps: float = spec(0.05, lo=0.0, hi=10.0, doc="at rest only if |mean gyro| is below")
     init_min_inlier_fraction: float = spec(0.5, lo=0.0, hi=1.0, doc="share of window ranges that must fit")
     init_max_speed_mps: float = spec(30.0, lo=0.1, hi=1000.0, doc="reject a fitted speed above")
+    zero_velocity_before_take_off: bool = spec(True, doc="ZUPTs from a rest init until the first motion")
+    zupt_sigma_mps: float = spec(0.02, lo=1e-4, hi=1.0)
+    zupt_period_s: float = spec(0.1, lo=0.02, hi=2.0, doc="IMU window per motion test and ZUPT")
+    motion_accel_mps2: float = spec(0.15, lo=0.01, hi=5.0, doc="| |f̄ − b_a| − g | above: moving")
+    motion_gyro_radps: float = spec(0.05, lo=0.001, hi=5.0, doc="|ω̄ − b_g| above: moving")
     record_nis: bool = spec(True, doc="keep (t, anchor, NIS, accepted) of every range")
 
     @property
@@ -159,6 +164,7 @@ class EskfStats:
     stale: int = 0  # older than the buffer
     gate_recoveries: int = 0
     init_ranges: int = 0
+    zero_velocity_updates: int = 0
     repropagated_steps: int = 0
     nis: list[tuple[float, int, float, bool]] = field(default_factory=list)
 
@@ -280,6 +286,8 @@ class Eskf:
         self._init_imu: deque[ImuSample] = deque(maxlen=max(cfg.init_min_imu_samples, 1) * 4)
         self._init_ranges: deque[RangeMeasurement] = deque(maxlen=2000)
         self._init_new_range = False
+        self._on_ground = False  # initialised at rest and not moved since: zero-velocity updates apply
+        self._still: deque[ImuSample] = deque(maxlen=max(int(round(cfg.zupt_period_s * cfg.imu_rate_hz)), 2))
 
     # ------------------------------------------------------------------------------------------ interface
     @property
@@ -315,6 +323,8 @@ class Eskf:
         self._head = dst
         self._oldest = max(self._oldest, dst - self._size + 1)
         self.stats.propagations += 1
+        if self._on_ground:
+            self._pre_take_off(imu)
 
     def update_range(self, meas: RangeMeasurement) -> bool:
         """Fuse one range at its measurement time. False when gated out (or older than the buffer)."""
@@ -488,8 +498,15 @@ class Eskf:
         dx = gain * nu
         # outer(pht, pht)/S rather than outer(K, pht): bit-exactly symmetric, so no symmetrising needed.
         p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
-        # Inject the error state into the nominal state (p,v and bg,ba are adjacent in both layouts).
-        x[0:6] += dx[0:6]
+        self._inject(s, dx)
+        self._mark_dirty(k)
+        return True
+
+    def _inject(self, s: int, dx: F64) -> None:
+        """Add the error-state correction to buffer slot s's nominal state and reset the error."""
+        x = self._x[s]
+        p_cov = self._p[s]
+        x[0:6] += dx[0:6]  # p, v and bg, ba are adjacent in both layouts
         x[15:21] += dx[9:15]
         if self._aug:
             x[_NX_CORE:] += dx[N_CORE:]
@@ -502,8 +519,36 @@ class Eskf:
             p_cov[TH_, :] = g @ p_cov[TH_, :]
             p_cov[:, TH_] = p_cov[:, TH_] @ g.T
             self._p[s] = 0.5 * (p_cov + p_cov.T)
-        self._mark_dirty(k)
-        return True
+
+    # ------------------------------------------------------------------------------ before take-off
+    def _pre_take_off(self, imu: ImuSample) -> None:
+        """Zero-velocity updates while the vehicle still sits where it initialised (see module docstring)."""
+        cfg = self.cfg
+        s = self._head % self._size
+        x = self._x[s]
+        self._still.append(imu)
+        if len(self._still) < self._still.maxlen:
+            return
+        f_mean = np.mean([m.accel_mps2 for m in self._still], axis=0) - x[_XBA]
+        w_mean = np.mean([m.gyro_radps for m in self._still], axis=0) - x[_XBG]
+        if (
+            abs(float(np.linalg.norm(f_mean)) - cfg.gravity_mps2) > cfg.motion_accel_mps2
+            or float(np.linalg.norm(w_mean)) > cfg.motion_gyro_radps
+        ):
+            self._on_ground = False
+            return
+        self._still.clear()
+        p_cov = self._p[s]
+        s_inn = p_cov[V_, V_] + cfg.zupt_sigma_mps**2 * np.eye(3)
+        nu = -x[_XV]
+        if float(nu @ np.linalg.solve(s_inn, nu)) > 16.27:  # χ²(3) 99.9 %: it is moving after all
+            self._on_ground = False
+            return
+        gain = np.linalg.solve(s_inn, p_cov[V_, :]).T
+        p_cov -= gain @ p_cov[V_, :]
+        self._p[s] = 0.5 * (p_cov + p_cov.T)
+        self._inject(s, gain @ nu)
+        self.stats.zero_velocity_updates += 1
 
     def _mark_dirty(self, k: int) -> None:
         if k < self._head:
@@ -538,6 +583,9 @@ class Eskf:
             fix = self._multilaterate(ranges, t_ref, fit_velocity=True)
             if fix is None or float(np.linalg.norm(fix[0][3:])) > cfg.init_max_speed_mps:
                 return
+            v_fit, v_cov = fix[0][3:], fix[1][3:, 3:]
+            if imu_quiet and float(v_fit @ np.linalg.solve(v_cov, v_fit)) < 11.34:
+                return  # quiet IMU, no significant velocity, yet no static fit: wait for better ranges
         self._start(fix[0], fix[1], gyro, acc, static)
         self._init_ranges.clear()
         self._init_imu.clear()
@@ -592,10 +640,20 @@ class Eskf:
             or len(np.unique(anchors[keep], axis=0)) < (4 if fit_velocity else 3)
         ):
             return None
-        anchors, z_obs, sig, dts = anchors[keep], z_obs[keep], sig[keep], dts[keep]
-        sol = least_squares(residuals, sol.x, jac=jacobian, bounds=(lower, upper))
+        all_anchors, all_z, all_sig, all_dts = anchors, z_obs, sig, dts
+        for _ in range(3):  # trimmed least squares: refit on the inliers until the inlier set settles
+            anchors, z_obs, sig, dts = all_anchors[keep], all_z[keep], all_sig[keep], all_dts[keep]
+            sol = least_squares(residuals, sol.x, jac=jacobian, bounds=(lower, upper))
+            if not sol.success:
+                return None
+            anchors, z_obs, sig, dts = all_anchors, all_z, all_sig, all_dts
+            new_keep = np.abs(residuals(sol.x)[: len(all_z)]) <= cfg.init_inlier_sigma
+            if np.array_equal(new_keep, keep) or np.count_nonzero(new_keep) < cfg.init_min_ranges:
+                break
+            keep = new_keep
+        anchors, z_obs, sig, dts = all_anchors[keep], all_z[keep], all_sig[keep], all_dts[keep]
         res = residuals(sol.x)[: len(z_obs)]
-        if not sol.success or math.sqrt(float(np.mean(res**2))) > cfg.init_max_residual_sigma:
+        if math.sqrt(float(np.mean(res**2))) > cfg.init_max_residual_sigma:
             return None
         jtj = sol.jac.T @ sol.jac
         # Near the anchors' plane JᵀJ is close to singular in z: invert on its eigenbasis with a cap.
@@ -658,6 +716,7 @@ class Eskf:
         x0[_XBA] = ba0
         self._head = 0
         self._oldest = 0
+        self._on_ground = static and cfg.zero_velocity_before_take_off
         self._t[0] = last.t
         self._x[0] = x0
         self._p[0] = p0

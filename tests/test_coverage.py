@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -155,8 +156,6 @@ def test_tower_mission_planned_coverage() -> None:
     assert rep.fraction_seen_2 >= 0.99
     assert np.nanmin(rep.band_fraction_seen_2) >= 0.98
     # Control: one agent's half alone leaves the far side of the tower unseen.
-    half = planned_camera_poses(
-        type(plan)(**{**plan.__dict__, "agents": plan.agents[:1]}), body_from_cam(0.0), rate_hz=2.0
-    )
+    half = planned_camera_poses(dataclasses.replace(plan, agents=plan.agents[:1]), body_from_cam(0.0), 2.0)
     alone = compute_coverage(turbine, half, cam, s, CoverageConfig(), z_range_m=plan.z_band_m)
     assert 0.5 < alone.fraction_seen_1 < 0.8

@@ -228,16 +228,17 @@ def test_inspection_speed(tower_plan: MissionPlan, blade_plan: MissionPlan) -> N
 def test_yaw_points_at_structure(
     turbine: Structure, tower_plan: MissionPlan, blade_plan: MissionPlan
 ) -> None:
-    for plan, share in ((tower_plan, 1.0), (blade_plan, 0.97)):
+    for plan in (tower_plan, blade_plan):
         for a in plan.agents:
             _, s = _inspect_samples(a, 0.5)
             closest, _ = _closest(turbine.mesh, s.position_m)
             d = closest - s.position_m
             bearing = np.arctan2(d[:, 1], d[:, 0])
             err = np.abs((s.yaw_rad - bearing + np.pi) % (2 * np.pi) - np.pi)
-            # The blade mission's top slice has a cusp where the nearest surface jumps from tower to blade
-            # tip; yaw turns there at the bounded rate.
-            assert np.mean(err < math.radians(10.0)) >= share, np.degrees(err.max())
+            # Largest on the blade mission's top slice, where the nearest surface switches from the tower
+            # to the blade tip and yaw turns at its bounded rate.
+            assert err.max() < math.radians(10.0), np.degrees(err.max())
+            assert np.median(err) < math.radians(1.0)
 
 
 def test_filter_known_answers() -> None:
