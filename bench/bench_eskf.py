@@ -147,7 +147,7 @@ def run(cls: type[Eskf], states: list[BodyState], seed: int, uwb_cfg: UwbConfig)
         "upd_mean": float(upd.mean()),
         "ms_per_sim_s": float((prop.sum() + upd.sum()) / 1e3 / sim_s),
         "rmse": math.sqrt(float(np.mean(sq))),
-        "repropagated": float(est.stats.repropagated_steps),
+        "reprop_per_s": float(est.stats.repropagated_steps) / sim_s,
     }
 
 
@@ -173,7 +173,7 @@ def main() -> None:
                     best[key] = r
     header = (
         f"{'filter':<7} {'ranges':<14} {'propagate µs med/mean':>22} {'update µs med/mean':>19} "
-        f"{'ms per sim s':>13} {'RMSE m':>7}"
+        f"{'ms per sim s':>13} {'re-prop/s':>9} {'RMSE m':>7}"
     )
     print(
         f"ESKF bench: {args.seconds:.0f} s helix, IMU 100 Hz, UWB 20 Hz round robin, seed {args.seed}, "
@@ -188,7 +188,8 @@ def main() -> None:
             r = best[(label, name)]
             print(
                 f"{name:<7} {label:<14} {r['prop_med']:>11.1f}/{r['prop_mean']:<10.1f} "
-                f"{r['upd_med']:>9.1f}/{r['upd_mean']:<9.1f} {r['ms_per_sim_s']:>13.2f} {r['rmse']:>7.3f}"
+                f"{r['upd_med']:>9.1f}/{r['upd_mean']:<9.1f} {r['ms_per_sim_s']:>13.2f} "
+                f"{r['reprop_per_s']:>9.0f} {r['rmse']:>7.3f}"
             )
     for label, _ in cases:
         f, n = best[(label, "fast")], best[(label, "naive")]

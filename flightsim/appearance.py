@@ -42,7 +42,9 @@ class Look:
 
 
 LOOKS: dict[str, Look] = {
-    "white": Look(paint_noise=0.010, paint_fine_noise=0.006, dirt=0.035, markings_per_m2=0.0, marking_contrast=0),
+    "white": Look(
+        paint_noise=0.010, paint_fine_noise=0.006, dirt=0.035, markings_per_m2=0.0, marking_contrast=0
+    ),
     "textured": Look(
         paint_noise=0.16, paint_fine_noise=0.08, dirt=0.06, markings_per_m2=1.2, marking_contrast=0.55
     ),
@@ -256,8 +258,9 @@ def _remap_points(img: U8, x: F32, y: F32, border: int, wrap_both: bool) -> U8:
     else:
         mx[:n] = x
         my[:n] = y
-    res = cv2.remap(img, mx.reshape(rows, _REMAP_COLS), my.reshape(rows, _REMAP_COLS), cv2.INTER_LINEAR,
-                    borderMode=border)
+    res = cv2.remap(
+        img, mx.reshape(rows, _REMAP_COLS), my.reshape(rows, _REMAP_COLS), cv2.INTER_LINEAR, borderMode=border
+    )
     return res.reshape(-1, 3)[:n]
 
 
@@ -270,13 +273,15 @@ def paint_tower(
     shape: tuple[int, int],
     height_m: float,
     mean_circumference_m: float,
+    base_circumference_m: float,
     base_z_m: float,
     look: Look,
     rng: np.random.Generator,
     door_theta_rad: float = -math.pi / 2,
 ) -> U8:
     """Tower atlas over (θ, z): columns θ ∈ [0, 2π) (wrapping), rows from the top (row 0, z = height)
-    to the bottom. `base_z_m` is where the tower leaves the foundation (splash zone, door)."""
+    to the bottom. `base_z_m` is where the tower leaves the foundation (splash zone, door at θ =
+    `door_theta_rad` from +x)."""
     h, w = shape
     tz = height_m / h  # metres per row
     tu = mean_circumference_m / w  # metres per column at mean radius (noise cells in metres)
@@ -292,7 +297,9 @@ def paint_tower(
     # Rain streaks: vertically elongated noise, stronger near the top (runoff from the nacelle) and at the
     # base; a splash zone of soil just above the foundation.
     streak = fractal_noise(shape, cells(3.0, 0.12), 1, rng, wrap_x=True)
-    streak_profile = 0.35 + 0.65 * np.exp(-(height_m - z_rows) / 6.0) + 0.5 * np.exp(-(z_rows - base_z_m) / 2.0)
+    streak_profile = (
+        0.35 + 0.65 * np.exp(-(height_m - z_rows) / 6.0) + 0.5 * np.exp(-(z_rows - base_z_m) / 2.0)
+    )
     dirt = np.clip(streak, 0.0, None) * (look.dirt * streak_profile)[:, None].astype(np.float32)
     splash = np.exp(-np.clip(z_rows - base_z_m, 0.0, None) / 0.35).astype(np.float32)
     splash_noise = np.clip(0.6 + 0.5 * fractal_noise(shape, cells(0.08, 0.08), 1, rng, wrap_x=True), 0.0, 1.5)
@@ -322,7 +329,7 @@ def paint_tower(
             cv2.circle(lum, (c, r + 3 * bolt_r), bolt_r, 0.86, -1, cv2.LINE_AA)
 
     img = to_u8(lum, PAINT_WHITE, dirt, DIRT_TINT)
-    _draw_door(img, height_m, base_z_m, tz, w, door_theta_rad, mean_circumference_m)
+    _draw_door(img, height_m, base_z_m, tz, door_theta_rad, base_circumference_m)
     if look.markings_per_m2 > 0:
         area = mean_circumference_m * height_m
         draw_markings(
@@ -332,38 +339,47 @@ def paint_tower(
 
 
 def _draw_door(
-    img: U8, height_m: float, base_z_m: float, tz: float, w: int, theta: float, mean_circ_m: float
+    img: U8, height_m: float, base_z_m: float, tz: float, theta: float, base_circ_m: float
 ) -> None:
-    """Access door with frame, hinges, handle, a vent grille and a sign: the feature-rich base."""
-    # The base circumference is larger than the mean; columns per metre there:
-    cols_per_m = w / (mean_circ_m * 1.5)
-    c0 = int(((theta % (2 * math.pi)) / (2 * math.pi)) * w)
-    half = int(0.45 * cols_per_m)
-    r_top = int((height_m - (base_z_m + 2.4)) / tz)
-    r_bot = int((height_m - (base_z_m + 0.3)) / tz)
-    door = (200, 202, 200)
-    cv2.rectangle(img, (c0 - half - 6, r_top - 6), (c0 + half + 6, r_bot + 6), (150, 150, 148), -1)
-    cv2.rectangle(img, (c0 - half, r_top), (c0 + half, r_bot), door, -1)
-    cv2.rectangle(img, (c0 - half, r_top), (c0 + half, r_bot), (60, 60, 60), 2, cv2.LINE_AA)
-    rows_per_m = 1.0 / tz
-    for zh in (0.5, 1.7):
-        r = int((height_m - (base_z_m + 0.3 + zh)) / tz)
-        cv2.rectangle(img, (c0 - half - 4, r - 8), (c0 - half + 4, r + 8), (90, 90, 90), -1)
-    r_handle = int((height_m - (base_z_m + 1.35)) / tz)
-    cv2.rectangle(img, (c0 + half - 16, r_handle - 3), (c0 + half - 4, r_handle + 3), (40, 40, 40), -1)
-    r_vent = int((height_m - (base_z_m + 0.6)) / tz)
-    for k in range(6):
-        r = r_vent - int(k * 0.04 * rows_per_m)
-        cv2.line(img, (c0 - half // 2, r), (c0 + half // 2, r), (110, 110, 110), 2, cv2.LINE_AA)
-    r_sign = int((height_m - (base_z_m + 2.0)) / tz)
-    cv2.rectangle(
-        img, (c0 - half // 3, r_sign - int(0.1 * rows_per_m)), (c0 + half // 3, r_sign), (30, 70, 160), -1
+    """Access door with frame, hinges, handle, a vent grille and a sign (sizes in metres): part of the
+    feature-rich base."""
+    w = img.shape[1]
+    tu = base_circ_m / w  # metres per column at the base
+
+    def col(x_m: float) -> int:  # door-centred horizontal offset → column
+        return int(round((theta % (2 * math.pi)) / (2 * math.pi) * w + x_m / tu))
+
+    def row(z_m: float) -> int:  # height above the foundation → row
+        return int(round((height_m - base_z_m - z_m) / tz))
+
+    def px(m: float) -> int:
+        return max(1, int(round(m / min(tu, tz))))
+
+    hw = 0.45
+    cv2.rectangle(img, (col(-hw - 0.04), row(2.44)), (col(hw + 0.04), row(0.26)), (150, 150, 148), -1)
+    cv2.rectangle(img, (col(-hw), row(2.4)), (col(hw), row(0.3)), (200, 202, 200), -1)
+    cv2.rectangle(img, (col(-hw), row(2.4)), (col(hw), row(0.3)), (60, 60, 60), px(0.012), cv2.LINE_AA)
+    for zh in (0.8, 2.0):  # hinges
+        cv2.rectangle(
+            img, (col(-hw - 0.03), row(zh + 0.06)), (col(-hw + 0.03), row(zh - 0.06)), (90, 90, 90), -1
+        )
+    cv2.rectangle(img, (col(hw - 0.12), row(1.37)), (col(hw - 0.03), row(1.33)), (40, 40, 40), -1)  # handle
+    for k in range(6):  # vent grille
+        r = row(0.5 + 0.04 * k)
+        cv2.line(img, (col(-0.22), r), (col(0.22), r), (110, 110, 110), px(0.012), cv2.LINE_AA)
+    cv2.rectangle(img, (col(-0.15), row(2.2)), (col(0.15), row(2.1)), (30, 70, 160), -1)  # sign
+    cv2.putText(
+        img,
+        "T-01",
+        (col(-0.13), row(2.115)),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.06 / (22 * tz),
+        (240, 240, 240),
+        px(0.008),
     )
-    cv2.putText(img, "T-01", (c0 - half // 3 + 3, r_sign - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (240, 240, 240), 1)
-    # A row of bolts around the door frame.
-    for r in range(r_top, r_bot, max(4, int(0.15 * rows_per_m))):
-        for c in (c0 - half - 10, c0 + half + 10):
-            cv2.circle(img, (c, r), 2, (120, 120, 118), -1, cv2.LINE_AA)
+    for z in np.arange(0.3, 2.4, 0.15):  # bolts around the door frame
+        for x in (-hw - 0.07, hw + 0.07):
+            cv2.circle(img, (col(x), row(float(z))), px(0.012), (120, 120, 118), -1, cv2.LINE_AA)
 
 
 def paint_concrete(shape: tuple[int, int], texel_m: float, rng: np.random.Generator, wrap_x: bool) -> U8:
@@ -385,15 +401,23 @@ def paint_concrete(shape: tuple[int, int], texel_m: float, rng: np.random.Genera
     return to_u8(lum, CONCRETE)
 
 
-def paint_blade(shape: tuple[int, int], span_m: float, mean_perimeter_m: float, look: Look,
-                rng: np.random.Generator, label: str) -> U8:
+def paint_blade(
+    shape: tuple[int, int],
+    span_m: float,
+    mean_perimeter_m: float,
+    look: Look,
+    rng: np.random.Generator,
+    label: str,
+) -> U8:
     """Blade atlas over (around-section arc length u, span s): columns wrap around the section with the
     trailing edge at u = 0 and the leading edge at u = 0.5; rows run root (row 0) → tip."""
     h, w = shape
     ts = span_m / h
     tu = mean_perimeter_m / w
     lum = np.ones(shape, dtype=np.float32)
-    cv2.scaleAdd(fractal_noise(shape, (3.0 / ts, 1.5 / tu), 4, rng, wrap_x=True), look.paint_noise, lum, dst=lum)
+    cv2.scaleAdd(
+        fractal_noise(shape, (3.0 / ts, 1.5 / tu), 4, rng, wrap_x=True), look.paint_noise, lum, dst=lum
+    )
     cv2.scaleAdd(white_noise(shape, rng), look.paint_fine_noise, lum, dst=lum)
     # Bond lines at the leading and trailing edges; a leading-edge protection tape a shade greyer.
     lum[:, 0] -= 0.05
@@ -411,11 +435,22 @@ def paint_blade(shape: tuple[int, int], span_m: float, mean_perimeter_m: float, 
         cv2.circle(img, (c, r_rec), max(2, int(0.03 / tu)), (70, 70, 72), -1, cv2.LINE_AA)
     r_lab = int(1.2 / ts)
     scale = max(0.3, 0.08 / ts / 22.0)
-    cv2.putText(img, label, (w // 4 - int(0.2 / tu), r_lab), cv2.FONT_HERSHEY_SIMPLEX, scale, (40, 40, 40), 2,
-                cv2.LINE_AA)
+    cv2.putText(
+        img,
+        label,
+        (w // 4 - int(0.2 / tu), r_lab),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        scale,
+        (40, 40, 40),
+        2,
+        cv2.LINE_AA,
+    )
     if look.markings_per_m2 > 0:
         draw_markings(
-            img, int(look.markings_per_m2 * span_m * mean_perimeter_m), look.marking_contrast, rng,
+            img,
+            int(look.markings_per_m2 * span_m * mean_perimeter_m),
+            look.marking_contrast,
+            rng,
             (0.2 / ts, 0.2 / tu),
         )
     return img
@@ -425,8 +460,12 @@ def paint_panel_tile(size: int, texel_m: float, look: Look, rng: np.random.Gener
     """Tiled detail for nacelle, hub and posts (multiplied by a per-face tint): GRP panels, grey-ish."""
     cell = 1.0 / texel_m
     lum = np.ones((size, size), dtype=np.float32)
-    cv2.scaleAdd(fractal_noise((size, size), (0.5 * cell, 0.5 * cell), 4, rng, True), max(look.paint_noise, 0.012),
-                 lum, dst=lum)
+    cv2.scaleAdd(
+        fractal_noise((size, size), (0.5 * cell, 0.5 * cell), 4, rng, True),
+        max(look.paint_noise, 0.012),
+        lum,
+        dst=lum,
+    )
     cv2.scaleAdd(white_noise((size, size), rng), look.paint_fine_noise, lum, dst=lum)
     step = size // 2
     for k in range(0, size, step):
@@ -434,36 +473,45 @@ def paint_panel_tile(size: int, texel_m: float, look: Look, rng: np.random.Gener
         lum[:, k] -= 0.05
     out = to_u8(lum, np.ones(3, dtype=np.float32))
     if look.markings_per_m2 > 0:
-        draw_markings(out, int(look.markings_per_m2 * (size * texel_m) ** 2), look.marking_contrast, rng,
-                      (0.2 * cell, 0.2 * cell))
+        draw_markings(
+            out,
+            int(look.markings_per_m2 * (size * texel_m) ** 2),
+            look.marking_contrast,
+            rng,
+            (0.2 * cell, 0.2 * cell),
+        )
     return out
 
 
 def paint_grass(size: int, texel_m: float, rng: np.random.Generator) -> U8:
-    """Tiled grass: tufts, blades of lighter/darker green, soil showing through, a few flowers."""
+    """Tiled grass: blades of lighter/darker green, soil specks, a few flowers. Only fine detail
+    (≤ ~0.3 m): larger variation lives in the non-tiled site maps, so the tile's repeat stays invisible."""
     cell = 1.0 / texel_m
     shape = (size, size)
-    lum = 1.0 + 0.18 * fractal_noise(shape, (0.6 * cell, 0.6 * cell), 5, rng, True)
+    lum = 1.0 + 0.16 * fractal_noise(shape, (0.15 * cell, 0.15 * cell), 3, rng, True)
     lum += 0.12 * white_noise(shape, rng)
-    hue = fractal_noise(shape, (1.5 * cell, 1.5 * cell), 3, rng, True)
-    soil = np.clip(fractal_noise(shape, (0.3 * cell, 0.3 * cell), 3, rng, True) - 1.4, 0.0, 1.0)
-    img = np.empty((size, size, 3), dtype=np.float32)
-    for c in range(3):
-        img[..., c] = lum * (GRASS[c] * (1.0 + 0.15 * hue * (1 if c == 0 else -0.3)))
+    hue = fractal_noise(shape, (0.3 * cell, 0.3 * cell), 2, rng, True)
+    soil = np.clip(fractal_noise(shape, (0.06 * cell, 0.06 * cell), 2, rng, True) - 1.8, 0.0, 1.0)
     soil_rgb = np.array([0.42, 0.34, 0.24], dtype=np.float32)
-    img = img * (1.0 - soil[..., None]) + soil_rgb * soil[..., None]
-    out = cv2.convertScaleAbs(img, alpha=255.0)
+    chans = []
+    for c in range(3):
+        g = lum * (GRASS[c] * (1.0 + 0.12 * hue * (1.0 if c == 0 else -0.3)))
+        chans.append(cv2.convertScaleAbs(g * (1.0 - soil) + soil_rgb[c] * soil, alpha=255.0))
+    out = cv2.merge(chans)
     n = int(size * size * 0.01)
     xs, ys = rng.integers(0, size, n), rng.integers(0, size, n)
     ang = rng.uniform(0.0, math.pi, n)  # seen from above, blades lie every way (no world-fixed stripes)
     ln = rng.uniform(0.02, 0.06, n) * cell
-    shade = rng.uniform(0.6, 1.4, n)
-    for x, y, a, length, s in zip(xs, ys, ang, ln, shade):
-        col = tuple(int(min(255, v * s * 255)) for v in GRASS)
-        cv2.line(out, (int(x), int(y)), (int(x + length * math.cos(a)), int(y - length * math.sin(a))), col, 1)
+    x1 = (xs + ln * np.cos(ang)).astype(int).tolist()
+    y1 = (ys - ln * np.sin(ang)).astype(int).tolist()
+    cols = np.clip(GRASS[None, :] * rng.uniform(0.6, 1.4, n)[:, None] * 255, 0, 255).astype(int).tolist()
+    for x, y, xe, ye, col in zip(xs.tolist(), ys.tolist(), x1, y1, cols):
+        cv2.line(out, (x, y), (xe, ye), col, 1)
     for _ in range(int(size * size * 2e-5)):
         col = (230, 220, 70) if rng.random() < 0.6 else (235, 235, 235)
-        cv2.circle(out, (int(rng.integers(size)), int(rng.integers(size))), max(1, int(0.006 * cell)), col, -1)
+        cv2.circle(
+            out, (int(rng.integers(size)), int(rng.integers(size))), max(1, int(0.006 * cell)), col, -1
+        )
     return out
 
 
@@ -471,7 +519,7 @@ def paint_gravel(size: int, texel_m: float, rng: np.random.Generator) -> U8:
     """Tiled crushed-stone gravel: pebbles of 1.5–4 cm in varied greys over finer grit."""
     cell = 1.0 / texel_m
     shape = (size, size)
-    lum = 0.8 + 0.1 * fractal_noise(shape, (0.5 * cell, 0.5 * cell), 4, rng, True)
+    lum = 0.8 + 0.1 * fractal_noise(shape, (0.1 * cell, 0.1 * cell), 3, rng, True)
     lum += 0.12 * white_noise(shape, rng)
     out = to_u8(lum, GRAVEL)
     n = int((size * texel_m) ** 2 / 0.03**2)
@@ -494,8 +542,9 @@ def paint_ground_variation(
     tower and an access track along −x that fades into the grass within the map."""
     texel = extent_m / size
     shape = (size, size)
-    bright = 1.0 + 0.12 * fractal_noise(shape, (feature_m / texel, feature_m / texel), 5, rng)
-    hue = fractal_noise(shape, (0.6 * feature_m / texel, 0.6 * feature_m / texel), 3, rng)
+    octaves = max(1, min(6, int(math.log2(max(feature_m / texel / 4.0, 1.0))) + 1))
+    bright = 1.0 + 0.14 * fractal_noise(shape, (feature_m / texel, feature_m / texel), octaves, rng)
+    hue = fractal_noise(shape, (0.6 * feature_m / texel, 0.6 * feature_m / texel), max(1, octaves - 2), rng)
     out = np.empty((size, size, 3), dtype=np.uint8)
     out[..., 0] = cv2.convertScaleAbs(bright, alpha=128.0)
     out[..., 2] = cv2.convertScaleAbs(1.0 + 0.5 * hue, alpha=128.0)
@@ -529,7 +578,9 @@ def paint_sky(shape: tuple[int, int], rng: np.random.Generator) -> U8:
     horizon and hazy far fields below it. Columns are azimuth [−π, π) (wrapping), rows elevation from
     SKY_EL_MAX (row 0) down to SKY_EL_MIN."""
     h, w = shape
-    el = np.deg2rad(SKY_EL_MAX_DEG - (np.arange(h) + 0.5) * (SKY_EL_MAX_DEG - SKY_EL_MIN_DEG) / h).astype(np.float32)
+    el = np.deg2rad(SKY_EL_MAX_DEG - (np.arange(h) + 0.5) * (SKY_EL_MAX_DEG - SKY_EL_MIN_DEG) / h).astype(
+        np.float32
+    )
     zenith = np.array([0.32, 0.52, 0.85], dtype=np.float32)
     horizon = np.array([0.74, 0.82, 0.92], dtype=np.float32)
     tree_rgb = np.array([0.14, 0.22, 0.11], dtype=np.float32)

@@ -12,10 +12,12 @@ axis), inf where nothing is hit. The extrinsic is `aerial_common.frames.body_fro
 FLU. Image colours are sRGB uint8 RGB; the sensor model works in linear units (gamma 2.0 approximation).
 
 Rendering: camera rays are computed once (the distorted pixel grid undistorted with
-`cv2.undistortPointsIter`), rotated per pose and cast with open3d (single-threaded by default); texture
-sampling, shading and sensor effects are vectorised numpy/cv2 in float32 (see scene.py).
+`cv2.undistortPoints`, iterated to convergence), rotated per pose and cast with open3d (single-threaded
+by default); texture sampling, shading and sensor effects are vectorised numpy/cv2 in float32 (see
+scene.py). Sensor model, in order: exposure gain × vignetting, motion blur, shot + read noise (luminance
+plus half-resolution chroma, as after demosaicing), clipping, gamma, 8-bit quantisation; JPEG on request.
 Motion blur averages homography-warped copies of the sharp frame over the exposure (a rotating camera
-sees a homography K R Kᐨ¹ of the mid-exposure image): exact for pure rotation including roll, ignoring
+sees a homography K Rᵀ K⁻¹ of the mid-exposure image): exact for pure rotation including roll, ignoring
 translation and distortion during the exposure.
 """
 
@@ -31,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from aerial_common.config import spec
 from aerial_common.frames import RigidTransform, body_from_cam
-from flightsim.scene import _NULL_TIMER, Scene, StageTimer
+from flightsim.scene import Scene, StageTimer
 
 __all__ = ["Camera", "CameraConfig", "RenderResult", "StageTimer", "decode_jpeg"]
 
@@ -51,7 +53,9 @@ class CameraConfig:
     k2: float = spec(0.0, lo=-1.0, hi=1.0)
     fps: float = spec(20.0, lo=0.1, hi=240.0)
     tilt_down_deg: float = spec(0.0, lo=-90.0, hi=90.0, doc="camera pitched down from the body x axis")
-    mount_translation_m: tuple[float, float, float] = spec((0.10, 0.0, -0.03), lo=-2.0, hi=2.0, doc="body FLU")
+    mount_translation_m: tuple[float, float, float] = spec(
+        (0.10, 0.0, -0.03), lo=-2.0, hi=2.0, doc="body FLU"
+    )
     exposure_gain: float = spec(0.8, lo=0.01, hi=100.0, doc="linear scene radiance → sensor full scale")
     vignetting: float = spec(0.15, lo=0.0, hi=0.9, doc="relative light loss at the image corners")
     read_noise: float = spec(0.003, lo=0.0, hi=0.2, doc="σ in linear full-scale units")
@@ -87,13 +91,16 @@ class Camera:
         cy = cfg.cy_px if cfg.cy_px is not None else (h - 1) / 2.0
         self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         self.dist = np.array([cfg.k1, cfg.k2, 0.0, 0.0, 0.0])
-        self.body_from_cam: RigidTransform = body_from_cam(math.radians(cfg.tilt_down_deg), cfg.mount_translation_m)
+        self.body_from_cam: RigidTransform = body_from_cam(
+            math.radians(cfg.tilt_down_deg), cfg.mount_translation_m
+        )
 
         uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         pix = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
         if np.any(self.dist):
+            # OpenCV's default is a fixed 5 iterations: iterate to convergence instead.
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            xy = cv2.undistortPointsIter(pix, self.K, self.dist, None, None, crit).reshape(-1, 2)
+            xy = cv2.undistortPoints(pix, self.K, self.dist, None, None, None, crit).reshape(-1, 2)
         else:
             xy = (pix.reshape(-1, 2) - self.K[:2, 2]) / np.array([fx, fy])
         dirs = np.column_stack([xy, np.ones(len(xy))])
@@ -143,7 +150,7 @@ class Camera:
             & (uv[:, 0] < self.width - 0.5)
             & (uv[:, 1] >= -0.5)
             & (uv[:, 1] < self.height - 0.5)
-            & (z <= self.config.max_range_m)
+            & (np.linalg.norm(pc, axis=1) <= self.config.max_range_m)
         )
         return uv, z, valid
 
@@ -158,7 +165,7 @@ class Camera:
         """Render one frame. `omega_body_radps` (body rates, FLU) drives motion blur; `rng` the sensor
         noise (None: no noise, deterministic)."""
         cfg = self.config
-        tm = timer or _NULL_TIMER
+        tm = timer if timer is not None else StageTimer()
         h, w = cfg.height, cfg.width
         radiance, t, part = scene.shade(
             world_from_cam.translation,
@@ -176,23 +183,47 @@ class Camera:
             if cfg.motion_blur and omega_body_radps is not None:
                 img = self._motion_blur(img, np.asarray(omega_body_radps, dtype=float))
             if rng is not None and (cfg.read_noise > 0 or cfg.shot_noise > 0):
-                sigma = np.maximum(img, 0.0)
-                sigma *= np.float32(cfg.shot_noise**2)
-                sigma += np.float32(cfg.read_noise**2)
-                np.sqrt(sigma, out=sigma)
-                sigma *= rng.standard_normal(img.shape, dtype=np.float32)
-                img += sigma
+                img += self._noise(img, rng)
             np.clip(img, 0.0, 1.0, out=img)
             np.sqrt(img, out=img)  # linear → sRGB (gamma 2.0)
             image = cv2.convertScaleAbs(img, alpha=255.0)
         return RenderResult(image, depth.reshape(h, w), part.reshape(h, w))
 
+    def _noise(self, img: F32, rng: np.random.Generator) -> F32:
+        """Shot + read noise, σ² = read² + shot²·signal, in linear units. Demosaicing correlates a colour
+        sensor's noise: a full-resolution luminance part plus a half-resolution chroma part (unit
+        variance per channel), which also halves the Gaussian draws."""
+        cfg = self.config
+        h, w = img.shape[:2]
+        lum = rng.standard_normal((h, w, 1), dtype=np.float32)
+        chroma = rng.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32)
+        chroma = cv2.resize(chroma, ((w + 1) // 2 * 2, (h + 1) // 2 * 2), interpolation=cv2.INTER_NEAREST)[
+            :h, :w
+        ]
+        noise = chroma
+        noise *= np.float32(0.6)
+        noise += np.float32(0.8) * lum
+        sigma = np.maximum(img, 0.0)
+        sigma *= np.float32(cfg.shot_noise**2)
+        sigma += np.float32(cfg.read_noise**2)
+        np.sqrt(sigma, out=sigma)
+        noise *= sigma
+        return noise
+
     def blur_length_px(self, omega_body_radps: ArrayLike) -> float:
         """Largest image motion over the exposure (pixels) for a body angular rate, over the image."""
         omega_cam = self.body_from_cam.rotation.inv().apply(np.asarray(omega_body_radps, dtype=float))
         hmat = self._rotation_homography(omega_cam, self.config.exposure_time_s)
-        corners = np.array([[0, 0], [self.width - 1, 0], [0, self.height - 1], [self.width - 1, self.height - 1],
-                            [self.K[0, 2], self.K[1, 2]]], dtype=np.float64)
+        corners = np.array(
+            [
+                [0, 0],
+                [self.width - 1, 0],
+                [0, self.height - 1],
+                [self.width - 1, self.height - 1],
+                [self.K[0, 2], self.K[1, 2]],
+            ],
+            dtype=np.float64,
+        )
         moved = cv2.perspectiveTransform(corners.reshape(-1, 1, 2), hmat).reshape(-1, 2)
         return float(np.max(np.linalg.norm(moved - corners, axis=1)))
 
@@ -212,13 +243,17 @@ class Camera:
         size = (self.width, self.height)
         for tau in (np.arange(n) + 0.5) / n - 0.5:
             hmat = self._rotation_homography(omega_cam, tau * cfg.exposure_time_s)
-            acc += cv2.warpPerspective(img, hmat, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            acc += cv2.warpPerspective(
+                img, hmat, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
         acc *= np.float32(1.0 / n)
         return acc
 
     def encode_jpeg(self, image_rgb: NDArray[np.uint8]) -> bytes:
         ok, buf = cv2.imencode(
-            ".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality]
+            ".jpg",
+            cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR),
+            [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality],
         )
         if not ok:
             raise RuntimeError("JPEG encoding failed")

@@ -38,11 +38,14 @@ def _write_text_atomic(path: Path, text: str) -> None:
 def fly(
     config: Annotated[Path, typer.Argument(help="mission TOML, e.g. configs/tower.toml")],
     out: Annotated[Path, typer.Option("-o", "--out", help="output directory")],
-    wind: Annotated[str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")] = None,
+    wind: Annotated[
+        str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="random seed override")] = None,
     plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
 ) -> None:
-    """Fly a whole mission in closed loop and write metrics.json and plots into OUT."""
+    """Fly a whole mission in closed loop; write OUT/mission.mcap (the flight log), metrics.json and plots."""
+    from flightsim.flight_log import fly_and_log
     from flightsim.metrics import mission_metrics
     from flightsim.mission import load_mission
     from flightsim.simulate import simulate
@@ -52,15 +55,32 @@ def fly(
         raise UserError(f"{out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     _write_text_atomic(out / "config.resolved.json", dump_json(cfg))
-    with Progress(TextColumn("[bold]flying[/] {task.description}"), BarColumn(), TextColumn("{task.fields[t]}"),
-                  TimeElapsedColumn(), console=console, transient=True) as bar:
+    with Progress(
+        TextColumn("[bold]flying[/] {task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
         task = bar.add_task(cfg.name, total=1.0, t="")
 
         def progress(t: float, total: float) -> None:
             bar.update(task, completed=min(t / max(total, 1e-9), 1.0), t=f"t={t:6.1f} s")
 
-        result = simulate(cfg, progress=progress)
+        if cfg.log.enabled:
+            flight = fly_and_log(cfg, out / "mission.mcap", progress=progress)
+            result = flight.result
+        else:
+            result = simulate(cfg, progress=progress)
     metrics = mission_metrics(result)
+    if cfg.log.enabled:
+        metrics["log"] = {
+            "files": [str(p) for p in flight.paths],
+            "bytes": sum(p.stat().st_size for p in flight.paths),
+            "frames": flight.frames_logged,
+            "defects": len(flight.defects),
+        }
     _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
         from flightsim.plots import plot_errors, plot_paths
@@ -68,23 +88,44 @@ def fly(
         plot_paths(result, out / "paths.png")
         plot_errors(result, out / "errors.png")
     _print_summary(metrics)
-    console.print(f"wrote {out}/metrics.json" + (", paths.png, errors.png" if plots else ""))
+    written = (
+        (["mission.mcap"] if cfg.log.enabled else [])
+        + ["metrics.json"]
+        + (["paths.png", "errors.png"] if plots else [])
+    )
+    console.print(f"wrote {out}/: " + ", ".join(written))
 
 
 def _print_summary(m: dict[str, Any]) -> None:
     from rich.table import Table
 
     table = Table(title=f"{m['mission']} (wind {m['wind_preset']}, seed {m['seed']})")
-    for col in ("agent", "flight s", "track RMSE m", "est RMSE 3-D m", "est RMSE z m", "MPC med ms", "landed"):
+    for col in (
+        "agent",
+        "flight s",
+        "track RMSE m",
+        "est RMSE 3-D m",
+        "est RMSE z m",
+        "MPC med ms",
+        "landed",
+    ):
         table.add_column(col)
     for a in m["agents"]:
-        table.add_row(a["agent"], f"{a['flight_time_s']:.0f}", f"{a['tracking_rmse_m']:.3f}",
-                      f"{a['estimation_rmse_3d_m']:.3f}", f"{a['estimation_rmse_vertical_m']:.3f}",
-                      f"{a['mpc_solve_median_ms']:.3f}", str(a["landed"]))
+        table.add_row(
+            a["agent"],
+            f"{a['flight_time_s']:.0f}",
+            f"{a['tracking_rmse_m']:.3f}",
+            f"{a['estimation_rmse_3d_m']:.3f}",
+            f"{a['estimation_rmse_vertical_m']:.3f}",
+            f"{a['mpc_solve_median_ms']:.3f}",
+            str(a["landed"]),
+        )
     console.print(table)
     sep = m["min_agent_separation_m"]
-    console.print(f"real-time factor {m['real_time_factor']:.1f}×"
-                  + (f", min separation {sep:.1f} m" if sep is not None else ""))
+    console.print(
+        f"real-time factor {m['real_time_factor']:.1f}×"
+        + (f", min separation {sep:.1f} m" if sep is not None else "")
+    )
 
 
 @app.command()
@@ -103,10 +144,14 @@ def plan(
     text = json.dumps(summary, indent=2)
     if json_out:
         _write_text_atomic(json_out, text)
-    console.print(f"Δλ = {summary['slice_spacing_m']:.2f} m, {len(summary['slices'])} slices, "
-                  f"mission {summary['mission_duration_s']:.0f} s")
+    console.print(
+        f"Δλ = {summary['slice_spacing_m']:.2f} m, {len(summary['slices'])} slices, "
+        f"mission {summary['mission_duration_s']:.0f} s"
+    )
     for a in summary["agents"]:
-        console.print(f"  {a['name']}: {a['work']} — flight {a['flight_time_s']:.0f} s, "
-                      f"inspection {a['inspection_time_s']:.0f} s, min clearance {a['min_clearance_m']:.2f} m")
+        console.print(
+            f"  {a['name']}: {a['work']} — flight {a['flight_time_s']:.0f} s, "
+            f"inspection {a['inspection_time_s']:.0f} s, min clearance {a['min_clearance_m']:.2f} m"
+        )
     for note in summary["notes"]:
         console.print(f"  note: {note}")

@@ -15,8 +15,9 @@ first tangent, y along the part's long axis; `px_m` metres per decal pixel) as s
 - lightning: dark burn mark with a star of scorch rays and a pit at the centre.
 The scene maps the decal into the part's atlas at the defect's true position (scene.py).
 
-Frames and units: site frame (z up), metres. Randomness: only the injected Generator; each defect
-stores the seed of its own look so it is painted identically in every scene built from it.
+Severity grades the size: each grade takes one fifth of the (log-uniform) size range, and the mark's
+opacity grows with it. Frames and units: site frame (z up), metres. Randomness: only the injected
+Generator; each defect stores the seed of its own look so it is painted identically in every scene.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.config import spec
+from flightsim.appearance import value_noise
 from flightsim.structure import PART_BLADE, PART_NAMES, PART_TOWER, Structure
 
 Category = Literal["crack", "erosion", "corrosion", "coating_loss", "lightning"]
@@ -40,9 +42,9 @@ CATEGORIES: tuple[str, ...] = ("crack", "erosion", "corrosion", "coating_loss", 
 class DefectConfig:
     total_count: int = spec(10, lo=0, hi=1000, doc="defects to inject (categories cycle, shuffled)")
     count_per_category: int | None = spec(None, lo=0, hi=200, doc="if set: this many of each category")
-    categories: tuple[str, ...] = spec(CATEGORIES, choices=CATEGORIES)
+    categories: tuple[str, ...] = spec(CATEGORIES, doc="any of: " + ", ".join(CATEGORIES))
     size_range_m: tuple[float, float] = spec((0.05, 0.5), lo=0.01, hi=2.0, doc="extent, log-uniform")
-    parts: tuple[str, ...] = spec(("tower", "blades"), choices=("tower", "blades"))
+    parts: tuple[str, ...] = spec(("tower", "blades"), doc="any of: tower, blades")
     tower_z_range_m: tuple[float, float] = spec((2.0, 60.0), lo=0.0, hi=300.0, doc="height band on the tower")
     blade_fraction: float = spec(0.4, lo=0.0, hi=1.0, doc="share of non-erosion defects on the blades")
     erosion_span_range: tuple[float, float] = spec((0.4, 0.97), lo=0.0, hi=1.0, doc="span fraction")
@@ -59,6 +61,12 @@ class DefectConfig:
             raise ValueError("categories must not be empty")
         if not self.parts:
             raise ValueError("parts must not be empty")
+        for c in self.categories:
+            if c not in CATEGORIES:
+                raise ValueError(f"categories: {c!r} is not one of: {', '.join(CATEGORIES)}")
+        for p in self.parts:
+            if p not in ("tower", "blades"):
+                raise ValueError(f"parts: {p!r} is not one of: tower, blades")
         if "erosion" in self.categories and "blades" not in self.parts and self.n_total() > 0:
             raise ValueError("leading-edge erosion needs 'blades' in parts")
 
@@ -138,7 +146,9 @@ def blade_frame(structure: Structure, k: int) -> tuple[NDArray[np.float64], NDAr
     h = np.deg2rad(cfg.rotor_heading_deg)
     axis = np.array([np.cos(h), np.sin(h), 0.0])
     heading = math.atan2(axis[1], axis[0])
-    rz = np.array([[math.cos(heading), -math.sin(heading), 0], [math.sin(heading), math.cos(heading), 0], [0, 0, 1]])
+    rz = np.array(
+        [[math.cos(heading), -math.sin(heading), 0], [math.sin(heading), math.cos(heading), 0], [0, 0, 1]]
+    )
     ang = np.deg2rad(cfg.rotor_angle_deg + 120.0 * k)
     rx = np.array([[1, 0, 0], [0, math.cos(ang), -math.sin(ang)], [0, math.sin(ang), math.cos(ang)]])
     return rz @ rx, structure.hub_centre_m
@@ -205,15 +215,20 @@ def inject_defects(structure: Structure, cfg: DefectConfig, rng: np.random.Gener
                 u, v = 1.0 - u, 1.0 - v
             p = tri[f, 0] + u * (tri[f, 1] - tri[f, 0]) + v * (tri[f, 2] - tri[f, 0])
             pid = int(part[f])
+            if pid == PART_TOWER and not z_lo <= p[2] <= z_hi:
+                continue
             if pid >= PART_BLADE and not _fits_on_blade(structure, pid - PART_BLADE, p, extent):
                 continue
             if all(
-                np.linalg.norm(p - np.asarray(d.position_m)) > 0.5 * (extent + d.extent_m) + cfg.min_separation_m
+                np.linalg.norm(p - np.asarray(d.position_m))
+                > 0.5 * (extent + d.extent_m) + cfg.min_separation_m
                 for d in placed
             ):
                 break
         else:
-            raise ValueError(f"could not place defect {i + 1} ({cat}) with min_separation_m={cfg.min_separation_m}")
+            raise ValueError(
+                f"could not place defect {i + 1} ({cat}) with min_separation_m={cfg.min_separation_m}"
+            )
         nrm = normals[f] / np.linalg.norm(normals[f])
         placed.append(
             Defect(
@@ -291,28 +306,34 @@ def decal(
 
 def _blob(xx, yy, rx, ry, rng, size, roughness=0.35, cells=6.0):
     """Irregular filled shape: an ellipse whose radius is perturbed by smooth noise; 1 at the centre."""
-    from flightsim.appearance import value_noise
-
     noise = value_noise((size, size), (size / cells, size / cells), rng)
     r = np.sqrt((xx / rx) ** 2 + (yy / ry) ** 2)
-    return np.clip((1.0 + roughness * noise - r) / 0.08, 0.0, 1.0), noise
+    # The edge radius varies in [(1 − ρ)/(1 + ρ), 1]: never beyond (rx, ry).
+    edge = (1.0 + roughness * np.tanh(noise)) / (1.0 + roughness)
+    return np.clip((edge - r) / 0.08, 0.0, 1.0), noise
 
 
 def _crack(xx, yy, half, px_m, size, rng, down):
     mask = np.zeros((size, size), dtype=np.uint8)
     c = (size - 1) / 2.0
-    width_px = max(1, int(round((0.002 + 0.0012 * half / 0.25 * 4) / px_m)))
+    # Visible cracks are 2–10 mm wide at the surface, wider with severity (set by the caller via half).
+    width_px = max(1, int(round(min(0.002 + 0.03 * half, 0.01) / px_m)))
     theta0 = rng.uniform(0, math.pi)
     lines = []
+    r_max = half / px_m - 2.0 * width_px
     for direction in (theta0, theta0 + math.pi):  # grow both ways from the centre
-        lines.append(_random_walk(c, c, direction, half, px_m, rng))
+        lines.append(_random_walk(c, c, direction, half, px_m, rng, c, r_max))
     for _ in range(int(rng.integers(1, 4))):
         base = lines[int(rng.integers(len(lines)))]
+        if len(base) < 3:
+            continue
         j = int(rng.integers(len(base) // 4, max(len(base) // 4 + 1, len(base) - 1)))
-        ang = math.atan2(base[-1][1] - base[0][1], base[-1][0] - base[0][0]) + rng.choice([-1, 1]) * rng.uniform(
-            0.4, 1.1
+        ang = math.atan2(base[-1][1] - base[0][1], base[-1][0] - base[0][0]) + rng.choice(
+            [-1, 1]
+        ) * rng.uniform(0.4, 1.1)
+        lines.append(
+            _random_walk(base[j][0], base[j][1], ang, half * rng.uniform(0.25, 0.55), px_m, rng, c, r_max)
         )
-        lines.append(_random_walk(base[j][0], base[j][1], ang, half * rng.uniform(0.25, 0.55), px_m, rng))
     for k, pts in enumerate(lines):
         poly = np.round(np.asarray(pts) * 16).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(mask, [poly], False, 255, width_px if k < 2 else max(1, width_px - 1), cv2.LINE_AA, 4)
@@ -323,15 +344,19 @@ def _crack(xx, yy, half, px_m, size, rng, down):
     return rgb, alpha
 
 
-def _random_walk(x0, y0, theta, length_m, px_m, rng):
+def _random_walk(x0, y0, theta, length_m, px_m, rng, centre, r_max_px):
+    """A wandering polyline of `length_m` from (x0, y0) (decal pixels), stopped at `r_max_px` from
+    `centre` so the mark stays within its extent."""
     step = max(1.0, 0.01 / px_m)
     n = max(2, int(length_m / px_m / step))
     pts = [(x0, y0)]
     x, y = x0, y0
     for _ in range(n):
         theta += rng.normal(0.0, 0.25)
-        x += step * math.cos(theta)
-        y += step * math.sin(theta)
+        nx, ny = x + step * math.cos(theta), y + step * math.sin(theta)
+        if math.hypot(nx - centre, ny - centre) > r_max_px:
+            break
+        x, y = nx, ny
         pts.append((x, y))
     return pts
 
@@ -349,14 +374,18 @@ def _erosion(xx, yy, half, px_m, size, rng, down):
 
 
 def _corrosion(xx, yy, half, px_m, size, rng, down):
-    # Rust spot of ~0.6 extent, a run-off streak reaching the rest of the extent downwards.
-    spot, noise = _blob(xx, yy, 0.32 * half, 0.32 * half, rng, size, roughness=0.5)
+    # Rust spot of ~0.8 extent across with satellite pits; a run-off streak down to the extent's edge.
+    spot, noise = _blob(xx, yy, 0.4 * half, 0.4 * half, rng, size, roughness=0.5)
+    for _ in range(int(rng.integers(3, 7))):
+        r, a = rng.uniform(0.45, 0.8) * half, rng.uniform(0, 2 * math.pi)
+        rad = rng.uniform(0.04, 0.1) * half
+        pit = np.clip(1.0 - np.hypot(xx - r * math.cos(a), yy - r * math.sin(a)) / (rad + px_m), 0.0, 1.0)
+        spot = np.maximum(spot, np.clip(3.0 * pit, 0.0, 1.0))
     along = xx * down[0] + yy * down[1]
     across = -xx * down[1] + yy * down[0]
-    streak_len = half
-    streak_w = 0.18 * half * (1.0 + 0.3 * np.clip(along / streak_len, 0, 1))
-    streak = np.clip(1.0 - np.abs(across) / streak_w, 0.0, 1.0) * np.clip(1.0 - along / streak_len, 0.0, 1.0)
-    streak *= (along > 0).astype(np.float32) * 0.55
+    streak_w = 0.22 * half * (1.0 + 0.3 * np.clip(along / half, 0, 1))
+    streak = np.clip(1.0 - np.abs(across) / streak_w, 0.0, 1.0) * np.clip(1.0 - along / half, 0.0, 1.0)
+    streak *= (along > 0).astype(np.float32) * 0.7
     mix = np.clip(0.5 + 0.6 * noise, 0.0, 1.0)[..., None]
     rgb = _RUST_DARK * (1 - mix) + _RUST_LIGHT * mix
     alpha = np.maximum(spot * (0.85 + 0.15 * np.clip(noise, -1, 1)), streak)

@@ -16,42 +16,58 @@ sensor, 300–1000 s, are longer than a mission) is discretised as
     Φ = I + F dt + (F dt)²/2,
     Q_d = Q_c dt + (F Q_c + Q_c Fᵀ) dt²/2 + (F Q_c Fᵀ + (F² Q_c + Q_c F²ᵀ)/2) dt³/3
 (the integral ∫ Φ(s) Q_c Φ(s)ᵀ ds to third order in dt, with Φ(s) ≈ I + F s + F² s²/2; G Q_c Gᵀ is
-diagonal because R Rᵀ = I). The
-test suite checks this against the exact Van Loan matrix exponential (`discretisation = "van_loan"`).
+diagonal because R Rᵀ = I). The test suite checks it against the exact Van Loan matrix exponential
+(`discretisation = "van_loan"`, the slow reference).
 
 Ranges (`update_range`): h = ‖p − a‖ (+ b_r), scalar sequential updates with a χ² innovation gate
-(ν²/S ≤ gate_sigma², one degree of freedom). A gate can lock a filter out: once it is confidently wrong it
-rejects the good ranges that would correct it. So when more than `recovery_reject_fraction` of the last
-`recovery_window` ranges were rejected — more than NLOS from a tower hides — the position and velocity
-variances are widened by the median rejected innovation squared (per second for velocity), so the ranges
-pass again and pull the filter back.
+(ν²/S ≤ gate_sigma², one degree of freedom; 3.5 σ by default). A gate can lock a filter out: once it is
+confidently wrong it rejects the good ranges that would correct it. So when more than
+`recovery_reject_fraction` of the last `recovery_window` ranges were rejected — more than NLOS behind a tower
+explains — the position and velocity variances are widened by the median rejected innovation squared (m²,
+and m²/s² for velocity), so the ranges pass again and pull the filter back.
 
 Delayed measurements: the filter keeps a ring buffer (`buffer_s`) of nominal states, covariances and IMU
 samples. A range measured at t < now is fused into the buffered state at or just before t (its prediction
 extrapolated by v·Δt to the exact measurement time, Δt < one IMU period) and the later buffer entries are
-re-propagated from their stored IMU samples. Re-propagation is lazy: several ranges arriving in one step
-cost one re-propagation. Ranges older than the buffer are dropped (counted as stale).
+re-propagated from their stored IMU samples — the same result as having fused it on time. Re-propagation
+is lazy: several ranges arriving in one step cost one re-propagation, paid by the next `propagate` or
+`estimate`. Ranges older than the buffer are dropped (counted as stale).
 
-Initialisation (automatic, from the first data): once `init_min_imu_samples` IMU samples and ranges from
-`init_min_anchors` distinct anchors within `init_window_s` are in, the position comes from robust nonlinear
-least-squares multilateration (scipy.optimize.least_squares, soft-L1 loss) with covariance (JᵀJ)⁻¹ from its
-Jacobian. All anchors of the paper lie at z = 0: a tag at height z and its mirror image at −z give the same
-ranges, and near the anchors' plane the vertical is unobservable to first order (∂r/∂z = z/r). The mirror is
-resolved by bounding z ≥ `init_min_height_m` (the vehicle is above the anchors' plane); an optional height
-prior (the take-off pad height, `init_height_prior_m`) bounds the vertical uncertainty on the ground, and the
-vertical σ is capped at `init_position_sigma_max_m`. Roll and pitch come from levelling the mean specific
-force; when the vehicle is at rest the mean gyro is the gyro bias and the accelerometer bias along gravity is
-|f̄| − g, while the horizontal accelerometer bias is indistinguishable from tilt (the initial covariance
-carries that correlation). Yaw is the operator's known take-off heading (`initial_yaw_rad`, σ
-`initial_yaw_sigma_rad`): UWB ranges plus an IMU observe yaw only under horizontal acceleration, and
-magnetometers fail near a steel turbine tower (the paper's lesson), so none is used.
+Initialisation (automatic, from the first data). Once `init_min_imu_samples` IMU samples and ranges from
+`init_min_anchors` distinct anchors within `init_window_s` are in, a fix comes from robust least-squares
+multilateration (scipy.optimize.least_squares: soft-L1, then trimmed ordinary fits on the 3 σ inliers) with
+covariance (JᵀJ)⁻¹ from the Jacobian of the last fit.
+- At rest or moving: if the IMU is quiet (small gyro/accel spread and a small mean rate) the fix is of
+  position alone; otherwise, or if a quiet IMU's static fit keeps failing for `init_static_timeout_s`
+  (uniform straight flight), it is of position and a constant velocity over the window.
+- The mirror: all the paper's anchors lie at z = 0, so a tag at height z and its mirror image at −z give the
+  same ranges, and near the anchors' plane the vertical is unobservable to first order (∂r/∂z = z/r) — a few
+  centimetres of positive range bias map into decimetres of height. The mirror is excluded by bounding
+  z ≥ `init_min_height_m` (the vehicle is above the anchors' plane); the vertical σ is capped at
+  `init_position_sigma_max_m`; a take-off from the ground should give the pad height as
+  `init_height_prior_m`, which the fix uses once as a prior.
+- Attitude: roll and pitch from levelling the mean specific force. At rest the mean gyro is the gyro bias and
+  the accelerometer bias along gravity is |f̄| − g; the horizontal accelerometer bias is indistinguishable
+  from tilt, and the initial covariance carries that correlation. Yaw is the operator's known take-off
+  heading (`initial_yaw_rad`, σ `initial_yaw_sigma_rad`): UWB ranges plus an IMU observe yaw only under
+  horizontal acceleration that changes direction in the body frame (a steady orbit facing the structure
+  leaves yaw and the lateral accelerometer bias hard to separate), and magnetometers fail near a steel tower
+  (the paper's lesson), so none is used.
+
+On the ground (zero-velocity updates). On the anchors' plane the ranges cannot hold the vertical, so while the
+vehicle rests the filter fuses v = 0 (σ `zupt_sigma_mps`, every `zupt_period_s`): from a rest initialisation
+until the IMU first shows motion (the mean specific force leaves g by `motion_accel_mps2`, the mean rate
+exceeds `motion_gyro_radps`, or the zero-velocity innovation fails a χ² test), and again after a landing —
+IMU quiet for `landed_quiet_s` with the estimated height within `landed_height_tolerance_m` of the start. A
+quiet IMU alone is not enough (uniform flight is quiet too); the height condition and the χ² test keep the
+updates off a vehicle that is still descending or drifting.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -72,6 +88,7 @@ N_CORE = 15
 # Nominal-state layout: p(3) v(3) R(9, row-major) bg(3) ba(3) [br(n)].
 _XP, _XV, _XR, _XBG, _XBA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21)
 _NX_CORE = 21
+_EV_RANGE, _EV_ZUPT, _EV_INFLATE = 0, 1, 2
 
 
 class NotInitialisedError(RuntimeError):
@@ -127,7 +144,11 @@ class EskfConfig:
     static_gyro_mean_radps: float = spec(0.05, lo=0.0, hi=10.0, doc="at rest only if |mean gyro| is below")
     init_min_inlier_fraction: float = spec(0.5, lo=0.0, hi=1.0, doc="share of window ranges that must fit")
     init_max_speed_mps: float = spec(30.0, lo=0.1, hi=1000.0, doc="reject a fitted speed above")
+    init_static_timeout_s: float = spec(5.0, lo=0.0, hi=600.0, doc="quiet IMU: try a moving fit after")
     zero_velocity_before_take_off: bool = spec(True, doc="ZUPTs from a rest init until the first motion")
+    zero_velocity_after_landing: bool = spec(True, doc="ZUPTs again once landed (quiet, near start z)")
+    landed_quiet_s: float = spec(1.0, lo=0.1, hi=60.0, doc="IMU quiet this long before a landing counts")
+    landed_height_tolerance_m: float = spec(1.0, lo=0.0, hi=100.0, doc="est. z above the start z allowed")
     zupt_sigma_mps: float = spec(0.02, lo=1e-4, hi=1.0)
     zupt_period_s: float = spec(0.1, lo=0.02, hi=2.0, doc="IMU window per motion test and ZUPT")
     motion_accel_mps2: float = spec(0.15, lo=0.01, hi=5.0, doc="| |f̄ − b_a| − g | above: moving")
@@ -141,8 +162,6 @@ class EskfConfig:
 
 def with_imu_noise(cfg: EskfConfig, imu: ImuConfig) -> EskfConfig:
     """`cfg` with its IMU noise figures taken from the sensor's configuration."""
-    from dataclasses import replace
-
     return replace(
         cfg,
         imu_rate_hz=imu.rate_hz,
@@ -165,13 +184,15 @@ class EskfStats:
     gate_recoveries: int = 0
     init_ranges: int = 0
     zero_velocity_updates: int = 0
+    landings: int = 0
     repropagated_steps: int = 0
     nis: list[tuple[float, int, float, bool]] = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------- small math
 def exp_so3(x: float, y: float, z: float) -> F64:
-    """Rodrigues' formula for Exp([x, y, z]) — written out because scipy's Rotation costs ~30 µs a call."""
+    """Rodrigues' formula for Exp([x, y, z]). Hand-written: scipy's Rotation.from_rotvec(...).as_matrix()
+    took ~26 µs a call here against ~4 µs for this; the test suite checks it against scipy."""
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
         a = 1.0 - th2 / 6.0
@@ -194,7 +215,7 @@ def _skew(x: float, y: float, z: float) -> F64:
 
 
 def discretise_series(f: F64, q: F64, dt: float) -> tuple[F64, F64]:
-    """(Φ, Q_d) for δẋ = F δx + w, E[w wᵀ] = diag(q) δ(t): second-order series (see module docstring)."""
+    """(Φ, Q_d) for δẋ = F δx + w, E[w wᵀ] = diag(q) δ(t): Φ to O(dt²), Q_d to O(dt³) (module docstring)."""
     n = len(q)
     eye = _EYE.get(n)
     if eye is None:
@@ -239,7 +260,9 @@ class Eskf:
     """Error-state EKF fusing IMU samples and UWB ranges. Implements flightsim.interfaces.Estimator.
 
     `anchors_m` must be the coordinates the ranging uses (`UwbConfig.anchors_m`). `initial_yaw_rad`
-    overrides the configured take-off heading (per agent).
+    overrides the configured take-off heading (per agent). Feed every IMU sample to `propagate` and every
+    range, when it arrives, to `update_range`; `estimate()` is valid once `is_initialised`. `stats` counts
+    accepted/rejected/stale ranges, lock-out recoveries, zero-velocity updates and re-propagated steps.
     """
 
     def __init__(self, cfg: EskfConfig, anchors_m: ArrayLike, initial_yaw_rad: float | None = None) -> None:
@@ -279,6 +302,9 @@ class Eskf:
         self._p = np.zeros((size, n, n))
         self._gyro = np.zeros((size, 3))
         self._acc = np.zeros((size, 3))
+        # What was fused into each entry after its propagation, replayed when the entry is re-propagated:
+        # (_EV_RANGE, meas, dt_extra) | (_EV_ZUPT,) | (_EV_INFLATE, variance).
+        self._events: list[list[tuple]] = [[] for _ in range(size)]
         self._head = -1  # k of the newest entry
         self._oldest = 0
         self._dirty = None  # smallest k whose entry must be re-propagated, or None
@@ -286,7 +312,10 @@ class Eskf:
         self._init_imu: deque[ImuSample] = deque(maxlen=max(cfg.init_min_imu_samples, 1) * 4)
         self._init_ranges: deque[RangeMeasurement] = deque(maxlen=2000)
         self._init_new_range = False
-        self._on_ground = False  # initialised at rest and not moved since: zero-velocity updates apply
+        self._on_ground = False  # resting on the ground: zero-velocity updates apply
+        self._rest_detection = cfg.zero_velocity_before_take_off or cfg.zero_velocity_after_landing
+        self._quiet_windows = 0
+        self._z_start = 0.0
         self._still: deque[ImuSample] = deque(maxlen=max(int(round(cfg.zupt_period_s * cfg.imu_rate_hz)), 2))
 
     # ------------------------------------------------------------------------------------------ interface
@@ -316,6 +345,7 @@ class Eskf:
             return  # duplicate or out-of-order sample: nothing to integrate
         dst = src + 1
         d = dst % self._size
+        self._events[d].clear()
         self._gyro[d] = imu.gyro_radps
         self._acc[d] = imu.accel_mps2
         self._t[d] = imu.t
@@ -323,8 +353,8 @@ class Eskf:
         self._head = dst
         self._oldest = max(self._oldest, dst - self._size + 1)
         self.stats.propagations += 1
-        if self._on_ground:
-            self._pre_take_off(imu)
+        if self._rest_detection:
+            self._rest_detector(imu)
 
     def update_range(self, meas: RangeMeasurement) -> bool:
         """Fuse one range at its measurement time. False when gated out (or older than the buffer)."""
@@ -349,7 +379,9 @@ class Eskf:
             k = self._head
             self._ensure(k)
             dt_extra = 0.0
-        return self._fuse_range(k, meas, dt_extra)
+        event = (_EV_RANGE, meas, dt_extra)
+        self._events[k % self._size].append(event)
+        return self._fuse_range(k, event, replay=False)
 
     def estimate(self) -> NavEstimate:
         if not self.is_initialised:
@@ -427,6 +459,8 @@ class Eskf:
         for j in range(self._dirty, k + 1):
             self._step(j - 1, j)
             self.stats.repropagated_steps += 1
+            for event in self._events[j % self._size]:
+                self._replay(j, event)
         self._dirty = k + 1 if k < self._head else None
 
     def _find(self, t: float) -> int | None:
@@ -440,8 +474,20 @@ class Eskf:
             k -= 1
         return None
 
+    def _replay(self, k: int, event: tuple) -> None:
+        kind = event[0]
+        if kind == _EV_RANGE:
+            self._fuse_range(k, event, replay=True)
+        elif kind == _EV_ZUPT:
+            self._zero_velocity_update(k, replay=True)
+        else:
+            idx = np.arange(6)
+            self._p[k % self._size][idx, idx] += event[1]
+
     # ---------------------------------------------------------------------------------------- update
-    def _fuse_range(self, k: int, meas: RangeMeasurement, dt_extra: float) -> bool:
+    def _fuse_range(self, k: int, event: tuple, replay: bool) -> bool:
+        """Fuse a range event at entry k. A replay (after re-propagation) is gated again but not counted."""
+        _, meas, dt_extra = event
         cfg = self.cfg
         s = k % self._size
         x = self._x[s]
@@ -469,31 +515,18 @@ class Eskf:
         nu = meas.range_m - pred
         nis = nu * nu / s_inn
         accepted = nis <= cfg.gate_chi2
-        if cfg.record_nis:
-            self.stats.nis.append((meas.t, j, nis, accepted))
-        if cfg.recovery_window:
-            self._recent.append(abs(nu) if not accepted else -1.0)
+        if not replay:
+            if cfg.record_nis:
+                self.stats.nis.append((meas.t, j, nis, accepted))
+            if accepted:
+                self.stats.accepted += 1
+            else:
+                self.stats.rejected += 1
+                self._check_lockout(k, abs(nu))
+            if cfg.recovery_window and accepted:
+                self._recent.append(-1.0)
         if not accepted:
-            self.stats.rejected += 1
-            recent = self._recent
-            n_rej = sum(1 for a in recent if a >= 0.0)
-            if (
-                cfg.recovery_window
-                and len(recent) == recent.maxlen
-                and n_rej > cfg.recovery_reject_fraction * len(recent)
-            ):
-                # Most ranges, from several anchors, disagree with the filter: the filter is the culprit.
-                # Widen position by the typical rejected innovation (and velocity by that per second) so
-                # the next ranges pass the gate and pull it back.
-                miss = float(np.median([a for a in recent if a >= 0.0]))
-                idx = np.arange(6)
-                p_cov[idx, idx] += miss * miss
-                recent.clear()
-                self.stats.gate_recoveries += 1
-                self._mark_dirty(k)
             return False
-        self.stats.accepted += 1
-
         gain = pht / s_inn
         dx = gain * nu
         # outer(pht, pht)/S rather than outer(K, pht): bit-exactly symmetric, so no symmetrising needed.
@@ -501,6 +534,26 @@ class Eskf:
         self._inject(s, dx)
         self._mark_dirty(k)
         return True
+
+    def _check_lockout(self, k: int, miss_m: float) -> None:
+        cfg = self.cfg
+        if not cfg.recovery_window:
+            return
+        recent = self._recent
+        recent.append(miss_m)
+        misses = [a for a in recent if a >= 0.0]
+        if len(recent) < recent.maxlen or len(misses) <= cfg.recovery_reject_fraction * len(recent):
+            return
+        # Most ranges, from several anchors, disagree with the filter: the filter is the culprit. Widen
+        # position by the typical rejected innovation (and velocity by that per second) so the next ranges
+        # pass the gate and pull it back.
+        miss = float(np.median(misses))
+        event = (_EV_INFLATE, miss * miss)
+        self._events[k % self._size].append(event)
+        self._replay(k, event)
+        recent.clear()
+        self.stats.gate_recoveries += 1
+        self._mark_dirty(k)
 
     def _inject(self, s: int, dx: F64) -> None:
         """Add the error-state correction to buffer slot s's nominal state and reset the error."""
@@ -520,35 +573,59 @@ class Eskf:
             p_cov[:, TH_] = p_cov[:, TH_] @ g.T
             self._p[s] = 0.5 * (p_cov + p_cov.T)
 
-    # ------------------------------------------------------------------------------ before take-off
-    def _pre_take_off(self, imu: ImuSample) -> None:
-        """Zero-velocity updates while the vehicle still sits where it initialised (see module docstring)."""
+    # ---------------------------------------------------------------------------------- on the ground
+    def _rest_detector(self, imu: ImuSample) -> None:
+        """Zero-velocity updates while the vehicle rests on the ground (see module docstring)."""
         cfg = self.cfg
-        s = self._head % self._size
-        x = self._x[s]
         self._still.append(imu)
         if len(self._still) < self._still.maxlen:
             return
+        s = self._head % self._size
+        x = self._x[s]
         f_mean = np.mean([m.accel_mps2 for m in self._still], axis=0) - x[_XBA]
         w_mean = np.mean([m.gyro_radps for m in self._still], axis=0) - x[_XBG]
-        if (
-            abs(float(np.linalg.norm(f_mean)) - cfg.gravity_mps2) > cfg.motion_accel_mps2
-            or float(np.linalg.norm(w_mean)) > cfg.motion_gyro_radps
-        ):
-            self._on_ground = False
-            return
         self._still.clear()
-        p_cov = self._p[s]
-        s_inn = p_cov[V_, V_] + cfg.zupt_sigma_mps**2 * np.eye(3)
-        nu = -x[_XV]
-        if float(nu @ np.linalg.solve(s_inn, nu)) > 16.27:  # χ²(3) 99.9 %: it is moving after all
+        quiet = (
+            abs(float(np.linalg.norm(f_mean)) - cfg.gravity_mps2) <= cfg.motion_accel_mps2
+            and float(np.linalg.norm(w_mean)) <= cfg.motion_gyro_radps
+        )
+        if not quiet:
             self._on_ground = False
+            self._quiet_windows = 0
             return
+        if not self._on_ground:
+            # After a landing: quiet for a while, and back near the height it started from.
+            self._quiet_windows += 1
+            if (
+                not cfg.zero_velocity_after_landing
+                or self._quiet_windows * cfg.zupt_period_s < cfg.landed_quiet_s
+                or x[2] > self._z_start + cfg.landed_height_tolerance_m
+            ):
+                return
+            self._on_ground = True
+            self.stats.landings += 1
+        k = self._head
+        self._events[s].append((_EV_ZUPT,))
+        if not self._zero_velocity_update(k, replay=False):
+            self._events[s].pop()
+            self._on_ground = False  # the velocity is not zero after all: it is moving
+            self._quiet_windows = 0
+
+    def _zero_velocity_update(self, k: int, replay: bool) -> bool:
+        s = k % self._size
+        p_cov = self._p[s]
+        s_inn = p_cov[V_, V_] + self.cfg.zupt_sigma_mps**2 * np.eye(3)
+        nu = -self._x[s, _XV]
+        if not replay and float(nu @ np.linalg.solve(s_inn, nu)) > 16.27:  # χ²(3) 99.9 %
+            return False
         gain = np.linalg.solve(s_inn, p_cov[V_, :]).T
         p_cov -= gain @ p_cov[V_, :]
         self._p[s] = 0.5 * (p_cov + p_cov.T)
         self._inject(s, gain @ nu)
-        self.stats.zero_velocity_updates += 1
+        if not replay:
+            self.stats.zero_velocity_updates += 1
+        self._mark_dirty(k)
+        return True
 
     def _mark_dirty(self, k: int) -> None:
         if k < self._head:
@@ -578,14 +655,15 @@ class Eskf:
         static = fix is not None
         if fix is None:
             # Moving: a constant-velocity fit, over a full window (6 unknowns) and from 4 or more anchors.
+            # With a quiet IMU only after the static fit has kept failing (uniform straight flight): a few
+            # NLOS ranges can fake a velocity, and a vehicle that is waiting to take off is the usual case.
             if t_last - ranges[0].t < 0.8 * cfg.init_window_s:
+                return
+            if imu_quiet and t_last - self._init_ranges[0].t < cfg.init_static_timeout_s:
                 return
             fix = self._multilaterate(ranges, t_ref, fit_velocity=True)
             if fix is None or float(np.linalg.norm(fix[0][3:])) > cfg.init_max_speed_mps:
                 return
-            v_fit, v_cov = fix[0][3:], fix[1][3:, 3:]
-            if imu_quiet and float(v_fit @ np.linalg.solve(v_cov, v_fit)) < 11.34:
-                return  # quiet IMU, no significant velocity, yet no static fit: wait for better ranges
         self._start(fix[0], fix[1], gyro, acc, static)
         self._init_ranges.clear()
         self._init_imu.clear()
@@ -717,6 +795,7 @@ class Eskf:
         self._head = 0
         self._oldest = 0
         self._on_ground = static and cfg.zero_velocity_before_take_off
+        self._z_start = float(fix[2])
         self._t[0] = last.t
         self._x[0] = x0
         self._p[0] = p0

@@ -13,10 +13,14 @@ from typing import Any
 
 from aerial_common.config import load_config, spec
 from flightsim.attitude import AttitudeConfig
+from flightsim.camera import CameraConfig
+from flightsim.defects import DefectConfig
 from flightsim.eskf import EskfConfig
 from flightsim.imu import ImuConfig
+from flightsim.logwriter import LogRates
 from flightsim.mpc import MpcConfig
 from flightsim.planner import PlannerConfig
+from flightsim.scene import SceneConfig
 from flightsim.structure import StructureConfig
 from flightsim.uwb import UwbConfig
 from flightsim.vehicle import VehicleConfig
@@ -27,11 +31,36 @@ from flightsim.wind import WindConfig
 class SimConfig:
     """How the closed loop is stepped and recorded."""
 
-    ground_init_s: float = spec(3.0, lo=0.5, hi=60.0, doc="time on the pad, rotors idle, while the EKF initialises")
+    ground_init_s: float = spec(
+        3.0, lo=0.5, hi=60.0, doc="time on the pad, rotors idle, while the EKF initialises"
+    )
     settle_s: float = spec(2.0, lo=0.0, hi=60.0, doc="time after the last landing before the run ends")
     record_rate_hz: float = spec(20.0, lo=1.0, hi=100.0, doc="rate of the metrics/plot time series")
     nlos: bool = spec(True, doc="UWB non-line-of-sight bias from the structure mesh (off: free space)")
     min_anchors_in_reach: int = spec(3, lo=3, hi=16, doc="planned path must see at least this many anchors")
+
+
+@dataclass(frozen=True)
+class GeoreferenceConfig:
+    """WGS84 position of the site origin (anchor A1) and the compass heading of the site's +x axis."""
+
+    latitude_deg: float = spec(lo=-90.0, hi=90.0)
+    longitude_deg: float = spec(lo=-180.0, hi=180.0)
+    height_m: float = spec(0.0, lo=-500.0, hi=9000.0, doc="ellipsoidal height of the origin")
+    heading_deg: float = spec(90.0, lo=0.0, hi=360.0, doc="compass bearing of +x (90 = +x points east)")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """What `flightsim fly` writes to the MCAP flight log."""
+
+    enabled: bool = spec(True, doc="write OUT/mission.mcap")
+    camera_rate_hz: float = spec(1.0, lo=0.0, hi=60.0, doc="frames logged per second per agent (0: none)")
+    compression: str = spec("zstd", choices=("zstd", "lz4", "none"))
+    split_per_agent: bool = spec(False, doc="one file per agent instead of topic prefixes in one file")
+    ground_truth: bool = spec(True, doc="true poses and defects on /truth/... topics (a real log lacks them)")
+    rates: LogRates = spec(default_factory=LogRates)
+    start_time_utc: str = spec("2026-06-01T10:00:00Z", doc="fixed mission start: logs stay deterministic")
 
 
 @dataclass(frozen=True)
@@ -48,6 +77,31 @@ class MissionConfig:
     uwb: UwbConfig = spec(default_factory=UwbConfig)
     estimator: EskfConfig = spec(default_factory=EskfConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
+    camera: CameraConfig = spec(default_factory=CameraConfig)
+    scene: SceneConfig = spec(default_factory=SceneConfig)
+    defects: DefectConfig = spec(default_factory=DefectConfig)
+    log: LogConfig = spec(default_factory=LogConfig)
+    georeference: GeoreferenceConfig | None = None
+
+    def validate(self) -> None:
+        vfov = self.camera.vfov_deg
+        if self.camera.fy_px is not None:
+            import math
+
+            vfov = math.degrees(2 * math.atan(self.camera.height / (2 * self.camera.fy_px)))
+        if abs(self.planner.camera_aperture_deg - vfov) > 0.5:
+            raise ValueError(
+                f"planner.camera_aperture_deg = {self.planner.camera_aperture_deg:g} must match the camera's "
+                f"vertical field of view ({vfov:.1f}°): the slice spacing is derived from it"
+            )
+        if self.scene.anchors_m != self.uwb.anchors_m:
+            raise ValueError(
+                "scene.anchors_m (the posts drawn) must equal uwb.anchors_m (the ranging anchors)"
+            )
+        if self.log.camera_rate_hz > self.camera.fps:
+            raise ValueError(
+                f"log.camera_rate_hz = {self.log.camera_rate_hz:g} exceeds camera.fps = {self.camera.fps:g}"
+            )
 
 
 def load_mission(path: str | Path, overrides: dict[str, Any] | None = None) -> MissionConfig:

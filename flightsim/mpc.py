@@ -83,9 +83,9 @@ class MpcConfig:
     q_position: tuple[float, ...] = spec((40.0, 40.0, 60.0), lo=0.0, hi=1e6, doc="x, y, z")
     q_velocity: tuple[float, ...] = spec((20.0, 20.0, 30.0), lo=0.0, hi=1e6, doc="x, y, z")
     q_attitude: tuple[float, ...] = spec((5.0, 5.0), lo=0.0, hi=1e6, doc="roll, pitch")
-    r_input: tuple[float, ...] = spec((50.0, 50.0, 1.0), lo=1e-6, hi=1e6, doc="roll cmd, pitch cmd, a_z")
+    r_input: tuple[float, ...] = spec((100.0, 100.0, 1.0), lo=1e-6, hi=1e6, doc="roll cmd, pitch cmd, a_z")
     r_delta: tuple[float, ...] = spec(
-        (50.0, 50.0, 0.5),
+        (100.0, 100.0, 0.5),
         lo=0.0,
         hi=1e6,
         doc="input-rate weight (per step of dt); raise it for smoother attitude in gusts",
@@ -95,7 +95,12 @@ class MpcConfig:
     pitch_tau_s: float = spec(0.259, lo=0.01, hi=2.0)
     pitch_gain: float = spec(0.78, lo=0.1, hi=2.0)
     drag_per_s: tuple[float, ...] = spec((0.0, 0.0, 0.0), lo=0.0, hi=10.0, doc="linear drag x, y, z")
-    max_tilt_rad: float = spec(0.35, lo=0.02, hi=1.0, doc="bound on |roll cmd| and |pitch cmd|")
+    max_tilt_rad: float = spec(
+        0.5,
+        lo=0.02,
+        hi=1.0,
+        doc="bound on |roll cmd| and |pitch cmd|; keep it within the attitude loop's tilt limit",
+    )
     min_thrust_to_weight: float = spec(0.3, lo=0.0, hi=1.0)
     max_thrust_to_weight: float = spec(1.8, lo=1.05, hi=5.0, doc="capped by max_thrust_n if given")
     max_yaw_rate_radps: float = spec(1.0, lo=0.01, hi=10.0, doc="rate limit of the yaw command")
@@ -107,7 +112,7 @@ class MpcConfig:
     obs_attitude_noise: float = spec(0.05, lo=1e-5, hi=10.0, doc="rad/s/√Hz, unmodelled attitude motion")
     obs_disturbance_rw: float = spec(1.0, lo=1e-5, hi=100.0, doc="m/s²/√s, random walk of d_xyz")
     obs_attitude_disturbance_rw: float = spec(0.05, lo=1e-5, hi=10.0, doc="rad/s/√s, of d_φ, d_θ")
-    max_disturbance_mps2: float = spec(5.0, lo=0.0, hi=50.0, doc="clamp on the estimated d_xyz")
+    max_disturbance_mps2: float = spec(6.0, lo=0.0, hi=50.0, doc="clamp on the estimated d_xyz")
     max_attitude_disturbance_radps: float = spec(0.5, lo=0.0, hi=10.0)
     osqp_eps_abs: float = spec(1e-5, lo=1e-9, hi=1.0)
     osqp_eps_rel: float = spec(1e-5, lo=0.0, hi=1.0)
@@ -545,10 +550,25 @@ class LinearMpc:
         x0 = np.concatenate([p_h, heading_from_site @ estimate.velocity_mps, [roll, pitch]])
 
         # Reference over the horizon, in the heading frame, and its quasi-steady targets.
-        samples = [reference.sample(t + k * cfg.dt_s) for k in range(n + 1)]
-        p_ref = heading_from_site @ np.array([s.position_m for s in samples]).T  # (3, N+1)
-        v_ref = heading_from_site @ np.array([s.velocity_mps for s in samples]).T
-        a_ref = heading_from_site @ np.array([s.acceleration_mps2 for s in samples]).T
+        ts = t + cfg.dt_s * np.arange(n + 1)
+        sample_many = getattr(reference, "sample_many", None)
+        if sample_many is not None:  # one vectorised call: 20× cheaper than sampling point by point
+            many = sample_many(ts)
+            pos_s, vel_s, acc_s, yaw0 = (
+                many.position_m,
+                many.velocity_mps,
+                many.acceleration_mps2,
+                many.yaw_rad[0],
+            )
+        else:
+            samples = [reference.sample(tk) for tk in ts]
+            pos_s = np.array([s.position_m for s in samples])
+            vel_s = np.array([s.velocity_mps for s in samples])
+            acc_s = np.array([s.acceleration_mps2 for s in samples])
+            yaw0 = samples[0].yaw_rad
+        p_ref = heading_from_site @ pos_s.T  # (3, N+1)
+        v_ref = heading_from_site @ vel_s.T
+        a_ref = heading_from_site @ acc_s.T
         rhs = np.vstack([a_ref, np.zeros((2, n + 1))])
         rhs -= self._a_ss_pv @ np.vstack([p_ref, v_ref])
         rhs -= (self._e_ss @ w)[:, None]
@@ -586,7 +606,7 @@ class LinearMpc:
         self._last_x0, self._last_w = x0, w
         self._u_prev = u0
 
-        cmd = self._command(u0, float(yaw), estimate.world_from_body, samples[0].yaw_rad)
+        cmd = self._command(u0, float(yaw), estimate.world_from_body, float(yaw0))
         self._last_cmd = cmd
         return cmd
 

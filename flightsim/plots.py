@@ -39,8 +39,18 @@ def plot_paths(result: SimulationResult, path: Path) -> Path:
         yaw = tr["yaw_reference"][air]
         step = max(len(yaw) // 60, 1)
         sel = slice(None, None, step)
-        ax.quiver(ref[sel, 0], ref[sel, 1], ref[sel, 2], np.cos(yaw[sel]), np.sin(yaw[sel]), 0 * yaw[sel],
-                  length=2.0, color=c, linewidth=0.6, alpha=0.7)
+        ax.quiver(
+            ref[sel, 0],
+            ref[sel, 1],
+            ref[sel, 2],
+            np.cos(yaw[sel]),
+            np.sin(yaw[sel]),
+            0 * yaw[sel],
+            length=2.0,
+            color=c,
+            linewidth=0.6,
+            alpha=0.7,
+        )
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
@@ -61,8 +71,14 @@ def plot_errors(result: SimulationResult, path: Path) -> Path:
         axes[0].plot(t, track, color=c, lw=0.8, label=a.name)
         axes[1].plot(t, np.linalg.norm(est, axis=1), color=c, lw=0.8, label=a.name)
         axes[2].plot(t, est[:, 2], color=c, lw=0.8, label=f"{a.name} z error")
-        axes[2].fill_between(t, -3 * tr["sigma_position"][air, 2], 3 * tr["sigma_position"][air, 2],
-                             color=c, alpha=0.15, label=f"{a.name} ±3σ")
+        axes[2].fill_between(
+            t,
+            -3 * tr["sigma_position"][air, 2],
+            3 * tr["sigma_position"][air, 2],
+            color=c,
+            alpha=0.15,
+            label=f"{a.name} ±3σ",
+        )
     axes[0].set_ylabel("tracking error [m]")
     axes[1].set_ylabel("estimation error 3-D [m]")
     axes[2].set_ylabel("vertical est. error [m]")

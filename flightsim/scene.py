@@ -12,8 +12,9 @@ at their true positions:
 - nacelle, hub, posts: a tiled panel texture by dominant-axis planar projection, × a per-face tint;
 - ground: planar (x, y) tiled grass and gravel detail, blended by a low-frequency site map;
 - far background: an (azimuth, elevation) map, shifted with camera height for the tree line's parallax.
-Per frame (`cast`, `albedo_linear`, `irradiance`, `background`) only ray casting, vectorised (u, v) from
-hit points, `cv2.remap` sampling and Lambert shading run — never procedural noise.
+Per frame (`Scene.shade`: `cast`, then per-part (u, v), normals and mip-mapped `cv2.remap` look-ups,
+then Lambert shading with sun-shadow rays, and `background_linear` for the misses) nothing procedural
+runs: no noise is evaluated per pixel.
 
 Frames and units: site frame (z up), metres; radiance/albedo in linear units where named `_linear`
 (sRGB is approximated as gamma 2.0: linear = srgb², cheap and close enough for a synthetic sensor).
@@ -53,7 +54,6 @@ PART_POST = 11
 SCENE_PART_NAMES = {**PART_NAMES, PART_GROUND: "ground", PART_POST: "post"}
 # Mip selection: footprint = t·α / cos^p (p = 1 would be the long axis: blurry at grazing angles).
 _LOD_COS_EXPONENT = 0.75
-_LOD_BIAS = 0.0
 NO_HIT = -1  # part id of a ray that hits nothing (sky / background)
 
 PAPER_ANCHORS_M = ((0.0, 0.0, 0.0), (26.1, 0.0, 0.0), (6.6, 24.8, 0.0), (19.5, 18.2, 0.0), (14.6, -21.7, 0.0))
@@ -63,17 +63,26 @@ PAPER_ANCHORS_M = ((0.0, 0.0, 0.0), (26.1, 0.0, 0.0), (6.6, 24.8, 0.0), (19.5, 1
 class SceneConfig:
     preset: str = spec("white", choices=ap.PRESETS, doc="'white' (honest) or 'textured' (SfM experiments)")
     ground_size_m: float = spec(
-        2000.0, lo=50.0, hi=10000.0, doc="side of the square ground, centred on the tower; the tree line stands at its edge"
+        2000.0,
+        lo=50.0,
+        hi=10000.0,
+        doc="side of the square ground, centred on the tower; the tree line stands at its edge",
     )
-    anchors_m: tuple[tuple[float, float, float], ...] = spec(PAPER_ANCHORS_M, doc="UWB anchor posts, site frame")
+    anchors_m: tuple[tuple[float, float, float], ...] = spec(
+        PAPER_ANCHORS_M, doc="UWB anchor posts, site frame"
+    )
     post_height_m: float = spec(1.5, lo=0.0, hi=10.0)
     sun_azimuth_deg: float = spec(150.0, lo=-360.0, hi=360.0, doc="direction to the sun, CCW from +x")
     sun_elevation_deg: float = spec(35.0, lo=1.0, hi=90.0)
-    sun_irradiance: float = spec(1.0, lo=0.0, hi=10.0, doc="relative to a white Lambertian at normal incidence")
+    sun_irradiance: float = spec(
+        1.0, lo=0.0, hi=10.0, doc="relative to a white Lambertian at normal incidence"
+    )
     ambient: float = spec(0.35, lo=0.0, hi=5.0, doc="sky light on an up-facing surface")
     cast_shadows: bool = spec(True, doc="one occlusion ray per sunlit pixel")
     tower_atlas_px: tuple[int, int] = spec((8192, 2048), lo=64, hi=16384, doc="rows (z) × columns (θ)")
-    blade_atlas_px: tuple[int, int] = spec((4096, 1024), lo=64, hi=16384, doc="rows (span) × columns (section)")
+    blade_atlas_px: tuple[int, int] = spec(
+        (4096, 1024), lo=64, hi=16384, doc="rows (span) × columns (section)"
+    )
     ground_texel_m: float = spec(0.01, lo=0.002, hi=0.1, doc="grass/gravel detail tile resolution")
     ground_tile_px: int = spec(1024, lo=64, hi=4096)
     raycast_threads: int = spec(1, lo=0, hi=256, doc="open3d ray-cast threads; 0 = all cores")
@@ -87,7 +96,8 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class Hits:
-    """First hits of a batch of rays (only the rays that hit within range), struct-of-arrays."""
+    """First hits of a batch of rays (only the rays that hit within range), struct-of-arrays, sorted by
+    part so that each part's hits are one contiguous slice (`parts[pid]`): per-part work is on views."""
 
     index: NDArray[np.int64]  # which rays hit
     t: F32  # distance along the (unit) ray direction, metres
@@ -100,13 +110,14 @@ class Hits:
     dy: F32
     dz: F32
     rays: F32  # (N, 6) all rays cast: origin, direction
+    parts: dict[int, slice]  # part id → its slice of the arrays above
 
 
 @dataclass(frozen=True)
 class _Surface:
     albedo: NDArray[np.uint8]  # (M, 3) sRGB
     normals: tuple[F32, F32, F32]  # unit, outward
-    tinted: NDArray[np.int64]  # hits whose albedo is multiplied by the face tint
+    tinted: list[slice]  # hits whose albedo is multiplied by the face tint
 
 
 class StageTimer:
@@ -173,7 +184,6 @@ class Scene:
         self._arc_table = (arc / arc[-1]).astype(np.float32)
 
         self._bake_textures(rng)
-        self._sky_map_shape = self.sky.shape
 
     # ------------------------------------------------------------------ build
     def _bake_textures(self, rng: np.random.Generator) -> None:
@@ -181,7 +191,14 @@ class Scene:
         rows, cols = cfg.tower_atlas_px
         mean_circ = math.pi * (self._r_base + self._r_top)
         tower_img = ap.paint_tower(
-            (rows, cols), self._tower_h, mean_circ, self._found_h, look, rng, door_theta_rad=-math.pi / 2
+            (rows, cols),
+            self._tower_h,
+            mean_circ,
+            2 * math.pi * self._r_base,
+            self._found_h,
+            look,
+            rng,
+            door_theta_rad=-math.pi / 2,
         )
         blade_rows, blade_cols = cfg.blade_atlas_px
         mean_chord = 0.5 * (sc.root_chord_m + sc.tip_chord_m)
@@ -202,27 +219,31 @@ class Scene:
             elif d.part_id >= PART_BLADE:
                 self._paint_defect(blade_imgs[d.part_id - PART_BLADE], d)
         self.tower_tex = ap.Texture(tower_img, texel_m=self._tower_h / rows, wrap_x=True)
-        self.blade_tex = [ap.Texture(img, texel_m=sc.blade_length_m / blade_rows, wrap_x=True) for img in blade_imgs]
+        self.blade_tex = [
+            ap.Texture(img, texel_m=sc.blade_length_m / blade_rows, wrap_x=True) for img in blade_imgs
+        ]
 
         found_cols = 2048
         found_texel = 2 * math.pi * max(self._found_r, 0.1) / found_cols
         found_rows = max(8, int(math.ceil((self._found_h + self._found_r) / found_texel)))
-        self._found_rows = found_rows
         self.foundation_tex = ap.Texture(
-            ap.paint_concrete((found_rows, found_cols), found_texel, rng, wrap_x=True), found_texel, wrap_x=True
+            ap.paint_concrete((found_rows, found_cols), found_texel, rng, wrap_x=True),
+            found_texel,
+            wrap_x=True,
         )
         panel_texel = 0.01
         self.panel_tex = ap.Texture(ap.paint_panel_tile(512, panel_texel, look, rng), panel_texel, wrap=True)
         gt = cfg.ground_texel_m
         self.grass_tex = ap.Texture(ap.paint_grass(cfg.ground_tile_px, gt, rng), gt, wrap=True)
         self.gravel_tex = ap.Texture(ap.paint_gravel(cfg.ground_tile_px, gt, rng), gt, wrap=True)
-        # Two site maps: near (pad, track, metre-scale variation; 8 cm texels) and far (tens of metres).
-        near_m = min(cfg.ground_size_m, 160.0)
+        # Two site maps: near (pad, track, metre-scale variation; 12 cm texels) and far (tens of metres).
+        near_m = min(cfg.ground_size_m, 240.0)
         self.ground_near_tex = ap.Texture(
-            ap.paint_ground_variation(2048, near_m, self._found_r + 5.0, rng, feature_m=4.0), near_m / 2048
+            ap.paint_ground_variation(2048, near_m, self._found_r + 5.0, rng, feature_m=10.0), near_m / 2048
         )
         self.ground_far_tex = ap.Texture(
-            ap.paint_ground_variation(2048, cfg.ground_size_m, None, rng, feature_m=60.0), cfg.ground_size_m / 2048
+            ap.paint_ground_variation(2048, cfg.ground_size_m, None, rng, feature_m=40.0),
+            cfg.ground_size_m / 2048,
         )
         self.sky = ap.Texture(ap.paint_sky((1024, 4096), rng), 1.0, wrap_x=True)
 
@@ -248,11 +269,14 @@ class Scene:
             return
         # Affine decal px → ROI texel: x = x0 + (i − n)·px_m·su − c0.
         m = np.array(
-            [[px_m * su, 0.0, x0 - n * px_m * su - c0], [0.0, px_m * sv, y0 - n * px_m * sv - r0]], dtype=np.float64
+            [[px_m * su, 0.0, x0 - n * px_m * su - c0], [0.0, px_m * sv, y0 - n * px_m * sv - r0]],
+            dtype=np.float64,
         )
         size = (c1 - c0, r1 - r0)
         w_rgb = cv2.warpAffine(rgb, m, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        w_a = cv2.warpAffine(alpha, m, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)[..., None]
+        w_a = cv2.warpAffine(alpha, m, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)[
+            ..., None
+        ]
         cols = np.arange(c0, c1) % atlas.shape[1]  # the atlas wraps around the part
         roi = atlas[r0:r1][:, cols].astype(np.float32)
         out = roi * (1.0 - w_a) + w_rgb * 255.0 * w_a
@@ -341,13 +365,22 @@ class Scene:
         res = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.config.raycast_threads)
         t = res["t_hit"].numpy()
         index = np.flatnonzero(t <= max_range_m)
-        th = t[index]
         prim = res["primitive_ids"].numpy()[index].astype(np.int64)
+        part = self.face_part[prim]
+        order = np.argsort(part, kind="stable")  # radix sort of int16: ~1 ms
+        index, prim, part = index[order], prim[order], part[order]
+        counts = np.bincount(part - part.min(), minlength=1) if part.size else np.zeros(0, np.int64)
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        first = int(part.min()) if part.size else 0
+        slices = {
+            first + i: slice(int(bounds[i]), int(bounds[i + 1])) for i in range(len(counts)) if counts[i]
+        }
+        th = t[index]
         d = rays[index, 3:]
         dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
         o = np.asarray(origin_m, dtype=np.float32)
         return Hits(
-            index, th, prim, self.face_part[prim], dx * th + o[0], dy * th + o[1], dz * th + o[2], dx, dy, dz, rays
+            index, th, prim, part, dx * th + o[0], dy * th + o[1], dz * th + o[2], dx, dy, dz, rays, slices
         )
 
     def _surface(self, hits: Hits, pixel_angle_rad: float) -> _Surface:
@@ -360,61 +393,56 @@ class Scene:
         nx = np.empty(m, dtype=np.float32)
         ny = np.empty(m, dtype=np.float32)
         nz = np.empty(m, dtype=np.float32)
-        part = hits.part
-        groups: list[tuple[NDArray[np.int64], ap.Texture | None]] = []
-
-        def put(sel, uu, vv, tx, n3):
-            u[sel], v[sel], texel[sel] = uu, vv, tx
-            nx[sel], ny[sel], nz[sel] = n3
-
-        sel = np.flatnonzero(part == PART_TOWER)
-        if sel.size:
-            uu, vv, tx, *n3 = self._tower_map(hits.x[sel], hits.y[sel], hits.z[sel], hits.prim[sel])
-            put(sel, uu, vv, tx, n3)
-            groups.append((sel, self.tower_tex))
-        sel = np.flatnonzero(part == PART_FOUNDATION)
-        if sel.size:
-            uu, vv, *n3 = self._foundation_map(hits.x[sel], hits.y[sel], hits.z[sel], hits.prim[sel])
-            put(sel, uu, vv, self.foundation_tex.texel_m, n3)
-            groups.append((sel, self.foundation_tex))
-        for k in range(3):
-            sel = np.flatnonzero(part == PART_BLADE + k)
-            if sel.size:
-                uu, vv, s, _, *n3 = self._blade_map(k, hits.x[sel], hits.y[sel], hits.z[sel])
-                put(sel, uu, vv, self._blade_texel(s), n3)
-                groups.append((sel, self.blade_tex[k]))
-        tiled = np.flatnonzero((part == PART_NACELLE) | (part == PART_HUB) | (part == PART_POST))
-        if tiled.size:
-            x, y, z = hits.x[tiled], hits.y[tiled], hits.z[tiled]
-            fn = self._face_normals[hits.prim[tiled]]
-            tnx, tny, tnz = fn[:, 0].copy(), fn[:, 1].copy(), fn[:, 2].copy()
-            hub = hits.part[tiled] == PART_HUB  # a sphere: analytic normal instead of its facets
-            if hub.any():
-                c = self.structure.hub_centre_m.astype(np.float32)
-                hx, hy, hz = x[hub] - c[0], y[hub] - c[1], z[hub] - c[2]
-                inv = np.float32(1.0) / np.sqrt(hx * hx + hy * hy + hz * hz)
-                tnx[hub], tny[hub], tnz[hub] = hx * inv, hy * inv, hz * inv
-            uu, vv = _planar_projection(x, y, z, fn, self.panel_tex.texel_m)
-            put(tiled, uu, vv, self.panel_tex.texel_m, (tnx, tny, tnz))
-            groups.append((tiled, self.panel_tex))
-        ground = np.flatnonzero(part == PART_GROUND)
-        if ground.size:
-            put(ground, 0.0, 0.0, self.config.ground_texel_m, (0.0, 0.0, 1.0))
-            groups.append((ground, None))
+        x, y, z, prim = hits.x, hits.y, hits.z, hits.prim
+        groups: list[tuple[slice, ap.Texture | None]] = []
+        tinted: list[slice] = []
+        for pid, sl in hits.parts.items():
+            if pid == PART_TOWER:
+                u[sl], v[sl], texel[sl], nx[sl], ny[sl], nz[sl] = self._tower_map(
+                    x[sl], y[sl], z[sl], prim[sl]
+                )
+                groups.append((sl, self.tower_tex))
+            elif pid == PART_FOUNDATION:
+                u[sl], v[sl], nx[sl], ny[sl], nz[sl] = self._foundation_map(x[sl], y[sl], z[sl], prim[sl])
+                texel[sl] = self.foundation_tex.texel_m
+                groups.append((sl, self.foundation_tex))
+            elif PART_BLADE <= pid < PART_BLADE + 3:
+                k = pid - PART_BLADE
+                u[sl], v[sl], s, _, nx[sl], ny[sl], nz[sl] = self._blade_map(k, x[sl], y[sl], z[sl])
+                texel[sl] = self._blade_texel(s)
+                groups.append((sl, self.blade_tex[k]))
+            elif pid == PART_GROUND:
+                nx[sl], ny[sl], nz[sl] = 0.0, 0.0, 1.0
+                texel[sl] = self.config.ground_texel_m
+                groups.append((sl, None))
+            elif pid in (PART_NACELLE, PART_HUB, PART_POST):  # tiled panel texture × face tint
+                fn = self._face_normals[prim[sl]]
+                nx[sl], ny[sl], nz[sl] = fn[:, 0], fn[:, 1], fn[:, 2]
+                if pid == PART_HUB:  # a sphere: analytic normal instead of its facets
+                    c = self.structure.hub_centre_m.astype(np.float32)
+                    hx, hy, hz = x[sl] - c[0], y[sl] - c[1], z[sl] - c[2]
+                    inv = np.float32(1.0) / np.sqrt(hx * hx + hy * hy + hz * hz)
+                    nx[sl], ny[sl], nz[sl] = hx * inv, hy * inv, hz * inv
+                u[sl], v[sl] = _planar_projection(x[sl], y[sl], z[sl], fn, self.panel_tex.texel_m)
+                texel[sl] = self.panel_tex.texel_m
+                groups.append((sl, self.panel_tex))
+                tinted.append(sl)
+            else:
+                raise ValueError(f"no material for part {pid}")
 
         cos_inc = np.abs(nx * hits.dx + ny * hits.dy + nz * hits.dz)
         np.maximum(cos_inc, np.float32(0.02), out=cos_inc)
         # Footprint in texels, between the short (t·α) and long (t·α/cos) axes of the pixel's footprint.
-        lod = hits.t * np.float32(pixel_angle_rad * 2.0**_LOD_BIAS)
+        lod = hits.t * np.float32(pixel_angle_rad)
         lod /= cos_inc ** np.float32(_LOD_COS_EXPONENT)
         lod /= texel
         albedo = np.empty((m, 3), dtype=np.uint8)
-        for sel, tex in groups:
+        for sl, tex in groups:
             if tex is None:
-                albedo[sel] = self._ground_albedo(hits.x[sel], hits.y[sel], lod[sel])
+                albedo[sl] = self._ground_albedo(x[sl], y[sl], lod[sl])
             else:
-                albedo[sel] = tex.sample(u[sel], v[sel], lod[sel])
-        return _Surface(albedo, (nx, ny, nz), tiled)
+                albedo[sl] = tex.sample(u[sl], v[sl], lod[sl])
+        return _Surface(albedo, (nx, ny, nz), tinted)
 
     def _lit(self, hits: Hits, surf: _Surface) -> F32:
         """Linear radiance (M, 3) = linear albedo × (sun · max(0, n·s) · visibility + ambient sky)."""
@@ -440,9 +468,9 @@ class Scene:
                 ndl[lit[occ]] = 0.0
         e = ndl * np.float32(cfg.sun_irradiance)
         e += np.float32(0.6 * cfg.ambient) + np.float32(0.4 * cfg.ambient) * nz
-        out = self._srgb_to_linear[surf.albedo]
-        if surf.tinted.size:
-            out[surf.tinted] *= self._face_tint_linear[hits.prim[surf.tinted]]
+        out = cv2.LUT(surf.albedo.reshape(-1, 1, 3), self._srgb_to_linear).reshape(-1, 3)
+        for sl in surf.tinted:
+            out[sl] *= self._face_tint_linear[hits.prim[sl]]
         out *= e[:, None]
         return out
 
@@ -545,7 +573,9 @@ class Scene:
     def _blade_texel(self, s: F32) -> F32:
         sc = self.structure.config
         rows, cols = self.config.blade_atlas_px
-        chord = np.float32(sc.root_chord_m) + np.float32(sc.tip_chord_m - sc.root_chord_m) * np.clip(s, 0.0, 1.0)
+        chord = np.float32(sc.root_chord_m) + np.float32(sc.tip_chord_m - sc.root_chord_m) * np.clip(
+            s, 0.0, 1.0
+        )
         texel_u = chord * np.float32(0.5 * self._unit_perimeter / cols)
         return np.sqrt(texel_u * np.float32(sc.blade_length_m / rows))
 
@@ -553,7 +583,9 @@ class Scene:
         """Sample a map centred on the tower axis spanning tex.shape × tex.texel_m metres."""
         half = np.float32(0.5 * tex.shape[1] * tex.texel_m)
         inv = np.float32(1.0 / tex.texel_m)
-        return tex.sample((x - self._axis_xy[0] + half) * inv - 0.5, (y - self._axis_xy[1] + half) * inv - 0.5)
+        return tex.sample(
+            (x - self._axis_xy[0] + half) * inv - 0.5, (y - self._axis_xy[1] + half) * inv - 0.5
+        )
 
     def _ground_albedo(self, x: F32, y: F32, lod: F32) -> NDArray[np.uint8]:
         """sRGB albedo of ground points; `lod` is the pixel footprint in detail-tile texels."""
@@ -592,8 +624,12 @@ def _site_mesh(structure: Structure, cfg: SceneConfig) -> tuple[trimesh.Trimesh,
     half = 0.5 * cfg.ground_size_m
     cx, cy = structure.axis_xy_m
     ground = trimesh.Trimesh(
-        vertices=[[cx - half, cy - half, 0.0], [cx + half, cy - half, 0.0], [cx + half, cy + half, 0.0],
-                  [cx - half, cy + half, 0.0]],
+        vertices=[
+            [cx - half, cy - half, 0.0],
+            [cx + half, cy - half, 0.0],
+            [cx + half, cy + half, 0.0],
+            [cx - half, cy + half, 0.0],
+        ],
         faces=[[0, 1, 2], [0, 2, 3]],
         process=False,
     )

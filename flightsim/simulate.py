@@ -31,8 +31,9 @@ from flightsim.wind import make_wind
 
 F64 = NDArray[np.float64]
 
-# A frame hook receives (agent, t, true state, estimate) at the camera rate; the camera/log layer plugs in here.
 LAND_HEIGHT_M = 0.15  # touch-down detector: within this of the ground once the reference has ended
+
+# A frame hook receives (agent, t, true state, estimate) at the camera rate; the camera/log layer plugs in.
 
 FrameHook = Callable[[str, float, BodyState, NavEstimate], None]
 
@@ -121,12 +122,18 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
                 plan=agent_plan,
                 plant=Hexacopter(cfg.vehicle, initial),
                 attitude=AttitudeController(cfg.attitude, cfg.vehicle),
-                mpc=LinearMpc(cfg.mpc, cfg.vehicle.total_mass_kg, cfg.vehicle.gravity_mps2,
-                              max_thrust_n=cfg.vehicle.max_thrust_n),
+                mpc=LinearMpc(
+                    cfg.mpc,
+                    cfg.vehicle.total_mass_kg,
+                    cfg.vehicle.gravity_mps2,
+                    max_thrust_n=cfg.vehicle.max_thrust_n,
+                ),
                 imu=Imu(cfg.imu, imu_rng),
                 uwb=UwbRanging(cfg.uwb, uwb_rng, scene=scene),
                 wind=make_wind(cfg.wind, wind_rng),
-                ekf=Eskf(with_imu_noise(cfg.estimator, cfg.imu), cfg.uwb.anchors_array_m, initial_yaw_rad=yaw0),
+                ekf=Eskf(
+                    with_imu_noise(cfg.estimator, cfg.imu), cfg.uwb.anchors_array_m, initial_yaw_rad=yaw0
+                ),
             )
         )
     return agents
@@ -145,6 +152,9 @@ class _ShiftedReference:
 
     def sample(self, t: float):  # noqa: ANN201
         return self._ref.sample(t - self._t0)
+
+    def sample_many(self, ts):  # noqa: ANN001, ANN201
+        return self._ref.sample_many(np.asarray(ts) - self._t0)
 
 
 def simulate(
@@ -175,7 +185,6 @@ def simulate(
     t = 0.0
     while True:
         t = k * dt
-        all_done = True
         for a in agents:
             if a.finished:
                 continue  # landed and disarmed: its log ends here
@@ -191,7 +200,6 @@ def simulate(
 
             if not a.ekf.is_initialised:
                 a.rotor_cmd = np.zeros(6)
-                all_done = False
             else:
                 est = a.ekf.estimate()
                 if a.t_start is None and t >= cfg.sim.ground_init_s:
@@ -202,14 +210,15 @@ def simulate(
                     a.command = a.mpc.update(t, est, ref)
                     gyro = imu.gyro_radps - est.gyro_bias_radps
                     a.rotor_cmd = a.attitude.update(a.command, est.world_from_body, gyro)
-                    if t - a.t_start > ref.duration_s and (a.plant.on_ground or state.position_m[2] < LAND_HEIGHT_M):
+                    if t - a.t_start > ref.duration_s and (
+                        a.plant.on_ground or state.position_m[2] < LAND_HEIGHT_M
+                    ):
                         a.finished = True  # touch-down detected at the end of the reference: disarm
                         a.rotor_cmd = np.zeros(6)
                 else:
                     a.rotor_cmd = np.zeros(6)
                 if not a.finished:
-                    all_done = False
-                sink.estimate(a.name, est)
+                    sink.estimate(a.name, est)
                 if k % record_every == 0:
                     _record(a, t, state, est, refs.get(a.name))
                 if frame_every and k % frame_every == 0 and a.t_start is not None and not a.finished:

@@ -183,15 +183,18 @@ class Hexacopter:
         if len(cmd) != N_ROTORS or not all(math.isfinite(c) for c in cmd):
             raise ValueError(f"rotor command must be {N_ROTORS} finite speeds, got {rotor_cmd_radps!r}")
         wind = np.asarray(wind_mps, dtype=float).tolist()
+        v_start = tuple(self._v)
         for _ in range(n):
             self._substep(h, cmd, wind)
         s = self.state
+        # The IMU integrates over its sample period: report the mean acceleration of the whole step,
+        # (v_end - v_start)/dt, which also carries touch-down impulses at their true size.
+        s.acceleration_mps2[:] = [(ve - vs) / dt for ve, vs in zip(self._v, v_start)]
         s.t += dt
         s.position_m[:] = self._p
         s.velocity_mps[:] = self._v
         s.omega_body_radps[:] = self._w
         s.rotor_speed_radps[:] = self._rotors
-        s.acceleration_mps2[:] = self._acc_prev
         s.world_from_body[:] = self._rotation()
         return s
 

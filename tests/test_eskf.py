@@ -127,7 +127,7 @@ class Run:
 
 def fly(
     seed: int,
-    duration_s: float = 40.0,
+    duration_s: float = 30.0,
     helix: Helix = Helix(),
     uwb_cfg: UwbConfig | None = None,
     eskf_cfg: EskfConfig | None = None,
@@ -224,7 +224,7 @@ def _cylinder_scene(radius_m: float = 2.25, height_m: float = 60.0):  # noqa: AN
 
 
 def test_nlos_behind_a_tower_is_gated() -> None:
-    r = fly(3, scene=_cylinder_scene(), uwb_cfg=UwbConfig(outlier_prob=0.0))
+    r = fly(3, duration_s=40.0, scene=_cylinder_scene(), uwb_cfg=UwbConfig(outlier_prob=0.0))
     nlos = [(m, ok) for m, ok in r.fused if m.nlos and m.t > 5.0]
     los = [(m, ok) for m, ok in r.fused if not m.nlos and m.t > 5.0]
     assert len(nlos) > 50  # the circle takes the tag behind the tower for some anchors
@@ -236,8 +236,8 @@ def test_nlos_behind_a_tower_is_gated() -> None:
 
 
 def test_gross_outliers_are_rejected() -> None:
-    r = fly(4, uwb_cfg=UwbConfig(outlier_prob=0.05, outlier_min_m=1.0))
-    states = {round(s.t / DT): s for s in truth(Helix(), 40.0)}
+    r = fly(4, uwb_cfg=UwbConfig(outlier_prob=0.08, outlier_min_m=1.0))
+    states = {round(s.t / DT): s for s in truth(Helix(), 30.0)}
     gross = []
     for m, ok in r.fused:
         true_range = np.linalg.norm(states[round(m.t / DT)].position_m - r.uwb.anchors_m[m.anchor_id])
@@ -267,6 +267,41 @@ def test_jittered_out_of_order_ranges() -> None:
     assert r.rmse() <= 0.10
 
 
+def test_late_out_of_order_ranges_give_the_on_time_result() -> None:
+    """The buffer's contract: a range fused late, into the past, with the later ranges replayed over the
+    re-propagated states, leaves the filter where fusing everything on time would have."""
+    states = truth(Helix(), 12.0)
+    rng = np.random.default_rng(17)
+    imu, uwb_cfg = Imu(ImuConfig(), rng), UwbConfig(latency_s=0.0, latency_jitter_s=0.0)
+    uwb = UwbRanging(uwb_cfg, rng)
+    samples = [imu.measure(st) for st in states]
+    ranges = [uwb.measure(st.t, st.position_m) for st in states]
+    delays = np.random.default_rng(18).uniform(0.0, 0.3, sum(len(r) for r in ranges))
+    yaw0 = yaw_of(states[0].world_from_body)
+    on_time = Eskf(EskfConfig(), uwb_cfg.anchors_m, initial_yaw_rad=yaw0)
+    late = Eskf(EskfConfig(), uwb_cfg.anchors_m, initial_yaw_rad=yaw0)
+    pending: list[tuple[float, RangeMeasurement]] = []
+    n = 0
+    for sample, due in zip(samples, ranges):
+        on_time.propagate(sample)
+        late.propagate(sample)
+        for m in due:
+            on_time.update_range(m)
+            delay = delays[n] if m.t > 3.0 else 0.0  # the initialiser takes the first ranges as they come
+            pending.append((m.t + delay, m))
+            n += 1
+        pending.sort(key=lambda p: p[0])
+        while pending and pending[0][0] <= sample.t + 1e-9:
+            late.update_range(pending.pop(0)[1])
+    for _, m in pending:  # the stragglers, then compare at the same time
+        late.update_range(m)
+    a, b = on_time.estimate(), late.estimate()
+    assert late.stats.repropagated_steps > 100
+    np.testing.assert_allclose(b.position_m, a.position_m, atol=1e-9)
+    np.testing.assert_allclose(b.velocity_mps, a.velocity_mps, atol=1e-9)
+    np.testing.assert_allclose(b.covariance, a.covariance, atol=1e-12)
+
+
 def test_ranges_older_than_the_buffer_are_dropped() -> None:
     r = fly(7, duration_s=8.0)
     est = r.est
@@ -277,15 +312,94 @@ def test_ranges_older_than_the_buffer_are_dropped() -> None:
 
 
 # ------------------------------------------------------------------------------------ initialisation
-def test_initialises_on_the_ground_above_the_anchor_plane() -> None:
-    """Take-off from a pad 0.15 m above the anchors' plane: the mirror solution (z < 0) must be excluded,
-    and once the vehicle climbs the estimate must settle."""
-    helix = Helix(z0_m=0.15, climb_mps=1.0, t_static_s=2.0, t_ramp_s=5.0, speed_mps=1.0)
-    r = fly(8, duration_s=30.0, helix=helix)
+def test_initialises_above_the_anchor_plane_without_a_height_prior() -> None:
+    """Hovering 0.5 m above the anchors' plane the ranges barely tell +z from −z: the fix must not take
+    the mirror solution below the plane."""
+    helix = Helix(z0_m=0.5, climb_mps=1.0, t_static_s=2.0, t_ramp_s=5.0, speed_mps=1.0)
+    r = fly(8, duration_s=25.0, helix=helix)
     assert r.t[0] <= 1.5
-    assert r.err_m[0, 2] + 0.15 >= 0.0  # estimated height is not below the plane
+    assert r.err_m[0, 2] + 0.5 >= 0.0  # the estimated height is not below the plane
     assert np.linalg.norm(r.err_m[0, :2]) < 0.3
-    assert r.rmse(after_s=15.0) <= 0.10
+    assert r.rmse(after_s=12.0) <= 0.10
+
+
+def test_take_off_from_the_ground_with_nlos() -> None:
+    """The closed loop's start: on the ground at z = 0 (on the anchors' plane, where ranges cannot hold the
+    vertical), pad height given as a prior, two anchors hidden by the tower; zero-velocity updates until
+    the IMU shows the take-off, then a climbing orbit."""
+    helix = Helix(z0_m=0.0, climb_mps=1.0, t_static_s=3.0, t_ramp_s=5.0, speed_mps=1.0)
+    cfg = EskfConfig(init_height_prior_m=0.0)
+    r = fly(8, duration_s=25.0, helix=helix, eskf_cfg=cfg, scene=_cylinder_scene())
+    assert any(m.nlos for m, _ in r.fused if m.t < 1.0)
+    assert r.t[0] <= 2.0
+    assert np.linalg.norm(r.err_m[0]) < 0.2
+    on_ground = r.t < 3.0
+    assert np.abs(r.err_m[on_ground, 2]).max() < 0.1  # held by the zero-velocity updates
+    assert r.est.stats.zero_velocity_updates >= 10 and not r.est._on_ground
+    assert np.abs(r.err_m[:, 2]).max() < 0.6  # the weak vertical while climbing out of the plane
+    assert r.rmse(after_s=12.0) <= 0.10
+
+
+def test_zero_velocity_updates_hold_the_height_while_waiting_on_the_ground() -> None:
+    helix = Helix(z0_m=0.0, t_static_s=30.0)  # 15 s on the ground, never taking off
+    cfg = EskfConfig(init_height_prior_m=0.0)
+    held = fly(16, duration_s=15.0, helix=helix, eskf_cfg=cfg)
+    no_zupt = replace(cfg, zero_velocity_before_take_off=False, zero_velocity_after_landing=False)
+    drift = fly(16, duration_s=15.0, helix=helix, eskf_cfg=no_zupt)
+    assert held.est._on_ground and held.est.stats.zero_velocity_updates > 100
+    assert np.abs(held.err_m[:, 2]).max() < 0.05
+    assert np.abs(drift.err_m[:, 2]).max() > 0.2  # vertical is unobservable from ranges in the plane
+
+
+def _hop(duration_s: float, height_m: float = 3.0) -> list[BodyState]:
+    """On the ground, up to `height_m` (2–6 s), hover, back down (8–12 s), on the ground again; level,
+    fixed heading, at a spot with line of sight to every anchor."""
+    t = np.arange(int(round(duration_s / DT))) * DT
+    move = 4.0
+
+    def profile(tt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        u = np.clip(tt / move, 0.0, 1.0)
+        inside = (tt > 0.0) & (tt < move)
+        s = 10 * u**3 - 15 * u**4 + 6 * u**5
+        ds = np.where(inside, (30 * u**2 - 60 * u**3 + 30 * u**4) / move, 0.0)
+        dds = np.where(inside, (60 * u - 180 * u**2 + 120 * u**3) / move**2, 0.0)
+        return s, ds, dds
+
+    (s1, d1, dd1), (s2, d2, dd2) = profile(t - 2.0), profile(t - 8.0)
+    z, vz, az = height_m * (s1 - s2), height_m * (d1 - d2), height_m * (dd1 - dd2)
+    rot = Rotation.from_euler("z", 0.4).as_matrix()
+    out = []
+    for k in range(len(t)):
+        p, v, a = np.array([5.0, -8.0, z[k]]), np.array([0.0, 0.0, vz[k]]), np.array([0.0, 0.0, az[k]])
+        out.append(BodyState(float(t[k]), p, v, rot, np.zeros(3), a))
+    return out
+
+
+def _fly_states(states: list[BodyState], seed: int, cfg: EskfConfig) -> tuple[np.ndarray, Eskf]:
+    rng = np.random.default_rng(seed)
+    imu, uwb_cfg = Imu(ImuConfig(), rng), UwbConfig()
+    uwb = UwbRanging(uwb_cfg, rng)
+    est = Eskf(cfg, uwb_cfg.anchors_m, initial_yaw_rad=yaw_of(states[0].world_from_body))
+    errs = []
+    for st in states:
+        est.propagate(imu.measure(st))
+        for m in uwb.measure(st.t, st.position_m):
+            est.update_range(m)
+        errs.append(est.estimate().position_m - st.position_m if est.is_initialised else np.full(3, np.nan))
+    return np.array(errs), est
+
+
+def test_zero_velocity_updates_resume_after_landing() -> None:
+    states = _hop(30.0)
+    t = np.array([s.t for s in states])
+    cfg = EskfConfig(init_height_prior_m=0.0)
+    err, est = _fly_states(states, 1, cfg)
+    assert est.stats.landings == 1
+    assert np.nanmax(np.abs(err[t > 14.0, 2])) < 0.1
+    err_off, _ = _fly_states(states, 1, replace(cfg, zero_velocity_after_landing=False))
+    assert np.nanmax(np.abs(err_off[t > 14.0, 2])) > 0.5  # on the plane the ranges cannot hold it
+    airborne = (t > 2.5) & (t < 11.5)
+    assert np.abs(err[airborne]).max() < 0.3  # no zero-velocity update fired during the hover at 3 m
 
 
 def test_initialises_in_flight_with_velocity() -> None:

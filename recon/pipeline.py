@@ -1,0 +1,335 @@
+"""`recon run` as a chain of stages over a run directory: ingest -> keyframes -> enhance -> sfm -> report.
+
+Each stage is a function from artifacts on disk (through recon.layout) to artifacts on disk, returning its
+report; the runner writes that report last, with a resume key (a hash of the stage's configuration and of
+the key of the stage before it, the first one also of the input logs' fingerprints). A rerun skips every
+stage whose report carries the current key; `from_stage` redoes that stage and all after it; a stage that
+runs first invalidates itself and every later stage, so a job killed at any point resumes where it was
+without mixing old and new artifacts. After each stage the run's frames table (frames.json / frames.csv)
+is republished, so whatever was computed stays usable.
+
+    from recon.config import load_recon_config
+    from recon.pipeline import run
+    result = run([Path("mission.mcap")], Path("runs/tower"), load_recon_config("configs/recon.toml"))
+
+Library code only: errors are UserError / InputFileError (the CLI turns them into messages), warnings are
+collected per stage (`RunResult.warnings`), progress goes to an optional `Progress`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+from aerial_common.config import to_dict
+from aerial_common.errors import InputFileError, UserError
+from recon import ingest as ingest_mod
+from recon.config import ReconConfig
+from recon.enhance import enhance_frames
+from recon.frames import FrameRecord, read_frames_json, write_frames_json
+from recon.keyframes import select_keyframes
+from recon.layout import STAGES, InputLog, RunLayout
+from recon.report import build_report
+from recon.sfm import run_sfm
+
+STAGE_VERSION = 1  # bump to invalidate every stage of existing runs when stage semantics change
+
+
+class Progress(Protocol):
+    """Where stages report progress (the CLI draws rich progress bars)."""
+
+    def begin(self, stage: str, description: str, total: int | None) -> None: ...
+
+    def advance(self, n: int = 1) -> None: ...
+
+    def end(self) -> None: ...
+
+
+class NullProgress:
+    def begin(self, stage: str, description: str, total: int | None) -> None:
+        pass
+
+    def advance(self, n: int = 1) -> None:
+        pass
+
+    def end(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class StageResult:
+    name: str
+    ran: bool  # False: skipped, its report was current
+    report: dict[str, Any]
+
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.report.get("warnings", []))
+
+
+@dataclass(frozen=True)
+class RunResult:
+    layout: RunLayout
+    resumed: bool  # the directory already held a run of these logs
+    stages: list[StageResult]
+    inputs: list[InputLog] = field(default_factory=list)
+
+    @property
+    def warnings(self) -> list[str]:
+        return [w for s in self.stages if s.name != "report" for w in s.warnings]
+
+    @property
+    def report(self) -> dict[str, Any]:
+        return self.stages[-1].report if self.stages and self.stages[-1].name == "report" else {}
+
+
+@dataclass
+class _Context:
+    layout: RunLayout
+    cfg: ReconConfig
+    logs: list[Path]
+    progress: Progress
+    warnings: list[str] = field(default_factory=list)
+
+    def stage_report(self, stage: str) -> dict[str, Any]:
+        rep = self.layout.read_stage_report(stage)
+        if rep is None:
+            raise InputFileError(f"{self.layout.stage_report(stage)}: missing; rerun with --from {stage}")
+        return rep
+
+
+# --------------------------------------------------------------------------- the stages
+
+
+def stage_ingest(ctx: _Context) -> dict[str, Any]:
+    """Logs -> images/, ingest/frames.json (+ site, structure, truth)."""
+    ctx.progress.begin("ingest", "reading logs", ingest_mod.planned_images(ctx.logs, ctx.cfg.ingest))
+    try:
+        out = ingest_mod.ingest(ctx.logs, ctx.layout, ctx.cfg.ingest, ctx.progress.advance)
+    finally:
+        ctx.progress.end()
+    ctx.warnings.extend(out.warnings)
+    ctx.layout.publish_frames(out.frames)
+    return out.report
+
+
+def _decode_grey(layout: RunLayout) -> Callable[[FrameRecord], np.ndarray]:
+    def decode(frame: FrameRecord) -> np.ndarray:
+        path = layout.image(frame)
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise InputFileError(f"{path}: missing or unreadable; rerun with --from ingest")
+        return img
+
+    return decode
+
+
+def stage_keyframes(ctx: _Context) -> dict[str, Any]:
+    """ingest/frames.json -> keyframes/frames.json (status keyframe / not_keyframe / rejected_blur)."""
+    frames = read_frames_json(ctx.layout.ingest_frames)
+    has_priors = bool(ctx.stage_report("ingest").get("has_priors"))
+    decode = _decode_grey(ctx.layout)
+    ctx.progress.begin("keyframes", "selecting keyframes", None)
+    try:
+        if has_priors:
+
+            def counted(frame: FrameRecord) -> np.ndarray:
+                ctx.progress.advance(1)
+                return decode(frame)
+
+            sel = select_keyframes(frames, counted, ctx.cfg.keyframes)
+            out, summary = sel.frames, sel.summary()
+        else:
+            # Without poses there is nothing to select by: every n-th frame of each agent goes to SfM.
+            out, summary = _stride_keyframes(frames, ctx.cfg.keyframe_stride_without_poses)
+    finally:
+        ctx.progress.end()
+    write_frames_json(ctx.layout.keyframes_frames, out)
+    ctx.layout.publish_frames(out)
+    per_agent: dict[str, int] = {}
+    for f in out:
+        per_agent[f.agent] = per_agent.get(f.agent, 0) + (f.status == "keyframe")
+    return {**summary, "keyframes_per_agent": per_agent, "by_pose": has_priors}
+
+
+def _stride_keyframes(frames: Sequence[FrameRecord], stride: int) -> tuple[list[FrameRecord], dict[str, int]]:
+    seen: dict[str, int] = {}
+    out = []
+    for f in sorted(frames, key=lambda f: (f.agent, f.t_s)):
+        k = seen.get(f.agent, 0)
+        seen[f.agent] = k + 1
+        out.append(f.replace(status="keyframe" if k % stride == 0 else "not_keyframe"))
+    by_id = {f.frame_id: f for f in out}
+    out = [by_id[f.frame_id] for f in frames]
+    n = sum(f.status == "keyframe" for f in out)
+    return out, {
+        "frames": len(out),
+        "candidates": n,
+        "keyframes": n,
+        "replaced": 0,
+        "kept_suspect": 0,
+        "decoded": 0,
+    }
+
+
+def _keyframes(layout: RunLayout) -> tuple[list[FrameRecord], list[FrameRecord]]:
+    frames = read_frames_json(layout.keyframes_frames)
+    return frames, [f for f in frames if f.status == "keyframe"]
+
+
+def stage_enhance(ctx: _Context) -> dict[str, Any]:
+    """Keyframe images -> enhance/images/ (CLAHE copies), resumable image by image."""
+    _, keyframes = _keyframes(ctx.layout)
+    cfg = ctx.cfg.enhance
+    if not cfg.enabled:
+        shutil.rmtree(ctx.layout.enhanced_dir, ignore_errors=True)
+        return {"enabled": False, "written": 0, "skipped": 0}
+    written = skipped = 0
+    batch = max(8, 4 * cfg.num_threads)
+    ctx.progress.begin("enhance", "CLAHE on keyframes", len(keyframes))
+    try:
+        for i in range(0, len(keyframes), batch):
+            part = keyframes[i : i + batch]
+            rep = enhance_frames(part, ctx.layout.images_dir, ctx.layout.enhanced_dir, cfg)
+            written += len(rep.written)
+            skipped += len(rep.skipped)
+            ctx.progress.advance(len(part))
+    finally:
+        ctx.progress.end()
+    return {"enabled": True, "written": written, "skipped": skipped, "keyframes": len(keyframes)}
+
+
+def stage_sfm(ctx: _Context) -> dict[str, Any]:
+    """Keyframes (enhanced or original images) -> sfm/model, sfm/points.ply, sfm/frames.json, frames table."""
+    layout = ctx.layout
+    frames, keyframes = _keyframes(layout)
+    has_priors = bool(ctx.stage_report("ingest").get("has_priors"))
+    cfg = ctx.cfg.sfm
+    if not has_priors:
+        cfg = dataclasses.replace(cfg, use_prior_position=False, align_without_priors=False)
+    image_dir = layout.enhanced_dir if ctx.cfg.enhance.enabled else layout.images_dir
+    # A rerun that reconstructs nothing must not leave the previous model looking current.
+    shutil.rmtree(layout.model_dir, ignore_errors=True)
+    layout.points_ply.unlink(missing_ok=True)
+    if len(keyframes) < 2:
+        ctx.warnings.append(
+            f"{layout.root}: {len(keyframes)} keyframe(s): too few for SfM; every frame keeps its UWB pose"
+        )
+        result_frames = [f.replace(status="unregistered") for f in keyframes]
+        stats: dict[str, Any] = {"registered": 0, "metric": False, "georegistration": "none", "points": 0}
+    else:
+        ctx.progress.begin("sfm", f"SfM on {len(keyframes)} keyframes (COLMAP log: logs/colmap.log)", None)
+        try:
+            res = run_sfm(keyframes, image_dir, layout.sfm_dir, cfg, layout.colmap_log)
+        finally:
+            ctx.progress.end()
+        result_frames, stats = res.frames, dict(res.stats)
+    by_id = {f.frame_id: f for f in result_frames}
+    merged = [by_id.get(f.frame_id, f) for f in frames]
+    write_frames_json(layout.sfm_frames, merged)
+    layout.publish_frames(merged)
+    n_reg = sum(f.status == "registered" for f in result_frames)
+    n_unreg = len(result_frames) - n_reg
+    if len(keyframes) >= 2 and n_reg == 0:
+        ctx.warnings.append(f"{layout.root}: SfM reconstructed nothing; every frame keeps its UWB pose")
+    elif n_unreg:
+        ctx.warnings.append(
+            f"{layout.root}: {n_unreg} of {len(result_frames)} keyframes not registered by SfM "
+            "(e.g. too little texture); they keep their UWB poses"
+        )
+    if n_reg and has_priors and not stats.get("metric", False):
+        ctx.warnings.append(f"{layout.root}: the model could not be put in the site frame (not metric)")
+    keep = (
+        "frames", "registered", "unregistered", "georegistration", "metric", "keypoints", "points",
+        "mean_reprojection_error_px", "mean_track_length", "refined_minus_prior", "timings_s", "pairing",
+        "models", "cameras",
+    )  # fmt: skip
+    return {
+        **{k: stats[k] for k in keep if k in stats},
+        "has_priors": has_priors,
+        "image_dir": str(image_dir.relative_to(layout.root)),
+        "model_dir": str(layout.model_dir.relative_to(layout.root)) if layout.model_dir.is_dir() else None,
+        "points_ply": str(layout.points_ply.relative_to(layout.root))
+        if layout.points_ply.is_file()
+        else None,
+    }
+
+
+def stage_report(ctx: _Context) -> dict[str, Any]:
+    """Everything above -> report/report.json, summary.txt, centres.png, errors.png."""
+    frames = read_frames_json(ctx.layout.sfm_frames)
+    reports = {s: ctx.stage_report(s) for s in STAGES if s != "report"}
+    return build_report(ctx.layout, frames, reports, ctx.cfg.report)
+
+
+_CHAIN: tuple[tuple[str, Callable[[_Context], dict[str, Any]], Callable[[ReconConfig], Any]], ...] = (
+    ("ingest", stage_ingest, lambda c: c.ingest),
+    ("keyframes", stage_keyframes, lambda c: (c.keyframes, c.keyframe_stride_without_poses)),
+    ("enhance", stage_enhance, lambda c: c.enhance),
+    ("sfm", stage_sfm, lambda c: (c.sfm, c.enhance.enabled)),
+    ("report", stage_report, lambda c: c.report),
+)
+assert tuple(name for name, _, _ in _CHAIN) == STAGES
+
+
+def _key(stage: str, section: Any, upstream: str) -> str:
+    doc = {"stage": stage, "version": STAGE_VERSION, "config": to_dict(section), "upstream": upstream}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+# --------------------------------------------------------------------------- the runner
+
+
+def run(
+    logs: Sequence[Path],
+    out_dir: Path,
+    cfg: ReconConfig,
+    *,
+    from_stage: str | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> RunResult:
+    """Run (or resume) the whole chain for `logs` in `out_dir`; see the module docstring."""
+    if from_stage is not None and from_stage not in STAGES:
+        raise UserError(f"--from {from_stage}: unknown stage (stages: {', '.join(STAGES)})")
+    logs = [Path(p) for p in logs]
+    inputs = ingest_mod.check_inputs(logs, cfg.ingest)  # before anything is written
+    layout = RunLayout(Path(out_dir))
+    resumed = layout.claim(inputs, force)
+    layout.write_json(layout.config, {"config": to_dict(cfg), "logs": [i.to_dict() for i in inputs]})
+    ctx = _Context(layout, cfg, logs, progress or NullProgress())
+    first_forced = STAGES.index(from_stage) if from_stage is not None else len(STAGES)
+    key = hashlib.sha256(json.dumps(sorted(i.fingerprint for i in inputs)).encode()).hexdigest()[:32]
+    results = []
+    for i, (name, fn, section) in enumerate(_CHAIN):
+        key = _key(name, section(cfg), key)
+        if i < first_forced and layout.stage_done(name, key):
+            report = layout.read_stage_report(name) or {}
+            results.append(StageResult(name, False, report))
+            continue
+        for later in STAGES[i:]:
+            layout.invalidate(later)
+        ctx.warnings = []
+        t0 = time.perf_counter()
+        body = fn(ctx)
+        report = {
+            "stage": name,
+            "status": "done",
+            "key": key,
+            "seconds": time.perf_counter() - t0,
+            **body,
+            "warnings": list(ctx.warnings) if name != "report" else body.get("warnings", []),
+        }
+        layout.write_stage_report(name, report)
+        results.append(StageResult(name, True, layout.read_stage_report(name) or report))
+    return RunResult(layout, resumed, results, inputs)
