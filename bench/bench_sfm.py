@@ -11,8 +11,8 @@ On the same images, in the same run:
 The table gives the time per sub-step, end to end, registered frames, camera-centre error against the
 truth (RMSE / median) for ours, the baseline and the priors, and the time ratios baseline / ours.
 
-Part 2 — CLAHE. Close-up frames of a textured tower and of a white (3 % contrast) tower; COLMAP SIFT
-keypoints per frame on the originals and on the CLAHE copies.
+Part 2 — CLAHE. Close-up frames (with sensor noise) of a textured tower and of a white (3 % contrast)
+tower: COLMAP SIFT keypoints per frame and SfM registration on the originals and on the CLAHE copies.
 
 Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--sigma 0.3] [--seed 0] [--workdir DIR]
 Timings on shared machines vary up to 2x between runs: compare ratios within one run.
@@ -58,7 +58,7 @@ def _steps(res: SfmResult) -> dict[str, float]:
     }
 
 
-def bench_sfm(root: Path, n: int, sigma_m: float, seed: int) -> None:
+def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) -> None:
     rng = np.random.default_rng(seed)
     scene = make_scene(rng)
     poses = helix_poses(2 * n, radius_m=6.0, z0_m=1.5, z1_m=4.5, turns=2.0)
@@ -74,13 +74,16 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int) -> None:
         poses=poses,
     )
     print(f"rendered {len(ds.frames)} frames at 640x480 in {time.perf_counter() - t0:.1f} s")
-    ours_cfg = SfmConfig(num_threads=2, seed=seed)
+    # The rendered texture yields ~7500 SIFT features per frame, far more than real footage (FACTS:
+    # ~580 at 640x480 on a turbine); both methods get the same cap so the bench runs in minutes.
+    ours_cfg = SfmConfig(num_threads=2, seed=seed, sift_max_num_features=max_features)
     base_cfg = dataclasses.replace(
         ours_cfg,
         pairing="exhaustive",
         use_prior_position=False,
         align_without_priors=True,
         sequential_overlap=0,
+        ba_global_ratio=1.1,  # COLMAP's default
     )
     rows = []
     for count in (n, 2 * n):
@@ -99,7 +102,10 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int) -> None:
 
     truth = ds.world_from_cam_true
     print()
-    print(f"SfM on rendered keyframes, 640x480, priors σ = {sigma_m} m per axis, 2 threads")
+    print(
+        f"SfM on rendered keyframes, 640x480, priors σ = {sigma_m} m per axis, "
+        f"SIFT cap {max_features}, 2 threads"
+    )
     head = f"{'N':>4} {'method':<9}" + "".join(f"{s + ' s':>16}" for s in STEPS)
     head += f"{'reg':>6}{'models':>8}{'pairs':>7}{'reproj px':>10}{'RMSE m':>9}{'median m':>9}{'max m':>8}"
     print(head)
@@ -133,38 +139,51 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int) -> None:
     print(f"peak RSS {_peak_rss_mib():.0f} MiB (ru_maxrss, whole process)")
 
 
-def bench_clahe(root: Path, seed: int, n: int = 6) -> None:
+def bench_clahe(root: Path, seed: int, n: int = 12, noise_dn: float = 1.0) -> None:
+    """Close-ups where the tower fills the image, with sensor noise (σ = noise_dn grey levels) added
+    because CLAHE amplifies noise as well as texture. SIFT is uncapped here (16384) so that the
+    keypoint counts are not truncated."""
     rng = np.random.default_rng(seed + 1)
     cfg = EnhanceConfig()
+    default_peak = SfmConfig().sift_peak_threshold
     print()
     print(
-        f"COLMAP SIFT keypoints per 640x480 close-up of the tower (mean over {n} frames), CLAHE clip "
-        f"{cfg.clip_limit}, {cfg.tile_grid}x{cfg.tile_grid} tiles"
+        f"CLAHE (clip {cfg.clip_limit}, {cfg.tile_grid}x{cfg.tile_grid} tiles) on {n} close-ups (640x480, "
+        f"the tower fills the image, sensor noise σ {noise_dn} DN):\n"
+        "COLMAP SIFT keypoints per frame (mean), frames registered by SfM with priors, median centre error"
     )
-    print(f"{'surface':<22}{'original':>10}{'CLAHE':>10}{'ratio':>8}")
+    print(
+        f"{'surface':<20}{'grey std':>9}{'CLAHE':>7}{'SIFT peak':>11}{'keypoints':>11}"
+        f"{'registered':>12}{'err m':>8}"
+    )
     for label, contrast in (("textured tower", 1.0), ("white tower (3 %)", 0.03)):
         scene = make_scene(rng, tower_radius_m=3.0, tower_contrast=contrast)
-        # 2 m from a 3 m radius tower: its surface fills the whole image.
-        poses = helix_poses(n, radius_m=5.0, z0_m=4.0, z1_m=5.0, turns=0.3, look_down_m=0.0)
+        # 2 m from a 3 m radius tower, looking level: its surface fills the whole image.
+        poses = helix_poses(n, radius_m=5.0, z0_m=4.0, z1_m=4.6, turns=0.15, look_down_m=0.0)
         d = root / f"clahe_{contrast}"
         ds = render_dataset(
             d / "orig", rng, n=n, width=640, height=480, supersample=1, scene=scene, poses=poses
         )
+        names = [image_name(f) for f in ds.frames]
+        for nm in names:
+            img = cv2.imread(str(d / "orig" / nm)).astype(np.float64)
+            img += rng.normal(0.0, noise_dn, img.shape)
+            cv2.imwrite(str(d / "orig" / nm), np.clip(np.round(img), 0, 255).astype(np.uint8))
         enhance_frames(ds.frames, d / "orig", d / "clahe", cfg)
-        counts = {}
-        for kind in ("orig", "clahe"):
-            names = [image_name(f) for f in ds.frames]
-            cam = colmap.camera_from_opencv(ds.K, np.zeros(4), 640, 480)
-            db = d / f"{kind}.db"
-            colmap.create_database(db, [cam], [colmap.ImageSpec(nm, 0) for nm in names])
-            with colmap.colmap_log(d / "colmap.log"):
-                colmap.extract_sift(db, d / kind, names, colmap.SiftOptions(num_threads=2))
-            counts[kind] = float(np.mean(list(colmap.keypoint_counts(db).values())))
-        grey = cv2.imread(str(d / "orig" / image_name(ds.frames[0])), cv2.IMREAD_GRAYSCALE)
-        print(
-            f"{label:<22}{counts['orig']:>10.0f}{counts['clahe']:>10.0f}{counts['clahe'] / counts['orig']:>8.2f}"
-            f"   (grey std {grey.std():.1f})"
-        )
+        grey = cv2.imread(str(d / "orig" / names[0]), cv2.IMREAD_GRAYSCALE).astype(float)
+        peaks = (default_peak,) if contrast == 1.0 else (default_peak, 0.002)
+        for peak in peaks:
+            for kind in ("orig", "clahe"):
+                sfm_cfg = SfmConfig(
+                    num_threads=2, seed=seed, sift_max_num_features=16384, sift_peak_threshold=peak
+                )
+                res = run_sfm(ds.frames, d / kind, d / f"sfm_{kind}_{peak}", sfm_cfg, d / "colmap.log")
+                kp = float(np.mean(list(colmap.keypoint_counts(res.database_path).values())))
+                err = pose_errors(res.frames, ds.world_from_cam_true, "refined").centre_median_m
+                print(
+                    f"{label:<20}{grey.std():>9.1f}{'on' if kind == 'clahe' else 'off':>7}{peak:>11.4f}"
+                    f"{kp:>11.0f}{res.num_registered:>9}/{n:<2}{err:>8.3f}"
+                )
 
 
 def main() -> None:
@@ -172,13 +191,14 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=40, help="frames per helix turn (N); 2N are also run")
     ap.add_argument("--sigma", type=float, default=0.3, help="prior noise per axis, m")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--features", type=int, default=2048, help="SIFT features per frame, both methods")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the artifacts here")
     ap.add_argument("--skip-clahe", action="store_true")
     args = ap.parse_args()
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
     root.mkdir(parents=True, exist_ok=True)
     try:
-        bench_sfm(root, args.n, args.sigma, args.seed)
+        bench_sfm(root, args.n, args.sigma, args.seed, args.features)
         if not args.skip_clahe:
             bench_clahe(root, args.seed)
     finally:

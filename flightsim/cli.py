@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -45,12 +47,30 @@ def fly(
     plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
 ) -> None:
     """Fly a whole mission in closed loop; write OUT/mission.mcap (the flight log), metrics.json and plots."""
-    from flightsim.flight_log import fly_and_log
-    from flightsim.metrics import mission_metrics
     from flightsim.mission import load_mission
-    from flightsim.simulate import simulate
 
     cfg = load_mission(config, _overrides(wind, seed))
+    with _naming(config):
+        _fly(cfg, out, plots)
+
+
+@contextmanager
+def _naming(config: Path) -> Iterator[None]:
+    """Planning and mission-check errors name the mission file they come from."""
+    from flightsim.planner import PlanningError
+    from flightsim.simulate import MissionCheckError
+
+    try:
+        yield
+    except (PlanningError, MissionCheckError) as exc:
+        raise type(exc)(f"{config}: {exc}") from None
+
+
+def _fly(cfg: Any, out: Path, plots: bool) -> None:
+    from flightsim.flight_log import fly_and_log
+    from flightsim.metrics import mission_metrics
+    from flightsim.simulate import simulate
+
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
@@ -81,6 +101,8 @@ def fly(
             "frames": flight.frames_logged,
             "defects": len(flight.defects),
         }
+        metrics["coverage"] = flight.coverage
+        metrics["defect_views"] = flight.defect_views
     _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
         from flightsim.plots import plot_errors, plot_paths
@@ -88,6 +110,15 @@ def fly(
         plot_paths(result, out / "paths.png")
         plot_errors(result, out / "errors.png")
     _print_summary(metrics)
+    if cfg.log.enabled:
+        cov = metrics["coverage"]
+        seen = sum(v >= 2 for v in flight.defect_views.values())
+        pl, fl = cov["planned"], cov["flown"]
+        console.print(
+            f"coverage of the inspected band (≥1 / ≥2 frames): planned {pl['fraction_seen_1']:.1%} / "
+            f"{pl['fraction_seen_2']:.1%}, flown {fl['fraction_seen_1']:.1%} / {fl['fraction_seen_2']:.1%}; "
+            f"defects seen by ≥2 frames: {seen}/{len(flight.defect_views)}"
+        )
     written = (
         (["mission.mcap"] if cfg.log.enabled else [])
         + ["metrics.json"]
@@ -140,7 +171,8 @@ def plan(
     from flightsim.structure import build_turbine
 
     cfg = load_mission(config)
-    summary = plan_mission(build_turbine(cfg.structure), cfg.planner).summary()
+    with _naming(config):
+        summary = plan_mission(build_turbine(cfg.structure), cfg.planner).summary()
     text = json.dumps(summary, indent=2)
     if json_out:
         _write_text_atomic(json_out, text)

@@ -78,7 +78,7 @@ from scipy.optimize import least_squares
 from aerial_common.config import spec
 from aerial_common.frames import rotation_from_rpy
 from flightsim.imu import ImuConfig
-from flightsim.interfaces import ImuSample, NavEstimate, RangeMeasurement
+from flightsim.interfaces import HeightMeasurement, ImuSample, NavEstimate, RangeMeasurement
 
 F64 = NDArray[np.float64]
 
@@ -88,7 +88,7 @@ N_CORE = 15
 # Nominal-state layout: p(3) v(3) R(9, row-major) bg(3) ba(3) [br(n)].
 _XP, _XV, _XR, _XBG, _XBA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21)
 _NX_CORE = 21
-_EV_RANGE, _EV_ZUPT, _EV_INFLATE = 0, 1, 2
+_EV_RANGE, _EV_ZUPT, _EV_INFLATE, _EV_HEIGHT = 0, 1, 2, 3
 
 
 class NotInitialisedError(RuntimeError):
@@ -383,6 +383,34 @@ class Eskf:
         self._events[k % self._size].append(event)
         return self._fuse_range(k, event, replay=False)
 
+    def update_height(self, meas: HeightMeasurement) -> bool:
+        """Fuse a barometric height above the take-off pad (the pad is the initialisation height).
+        Before initialisation it is ignored. False when gated out."""
+        if not self.is_initialised:
+            return False
+        k = self._find(meas.t) if self.cfg.handle_delay else self._head
+        if k is None:
+            self.stats.stale += 1
+            return False
+        self._ensure(k)
+        event = (_EV_HEIGHT, meas)
+        self._events[k % self._size].append(event)
+        return self._fuse_height(k, event, replay=False)
+
+    def _fuse_height(self, k: int, event: tuple, replay: bool) -> bool:
+        meas = event[1]
+        s = k % self._size
+        p_cov = self._p[s]
+        pht = p_cov[:, 2].copy()  # H = e_z on position
+        s_inn = float(pht[2]) + meas.sigma_m * meas.sigma_m
+        nu = meas.height_m - (float(self._x[s, 2]) - self._z_start)
+        if not replay and nu * nu / s_inn > self.cfg.gate_chi2:
+            return False
+        p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
+        self._inject(s, pht * (nu / s_inn))
+        self._mark_dirty(k)
+        return True
+
     def estimate(self) -> NavEstimate:
         if not self.is_initialised:
             raise NotInitialisedError("the estimator has not initialised yet (needs IMU samples and ranges)")
@@ -480,6 +508,8 @@ class Eskf:
             self._fuse_range(k, event, replay=True)
         elif kind == _EV_ZUPT:
             self._zero_velocity_update(k, replay=True)
+        elif kind == _EV_HEIGHT:
+            self._fuse_height(k, event, replay=True)
         else:
             idx = np.arange(6)
             self._p[k % self._size][idx, idx] += event[1]

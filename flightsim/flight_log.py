@@ -18,6 +18,7 @@ from flightsim.defects import Defect, inject_defects
 from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.logwriter import McapLogWriter
 from flightsim.mission import MissionConfig
+from flightsim.mission_coverage import defect_views, mission_coverage
 from flightsim.planner import plan_mission
 from flightsim.scene import Scene, build_scene
 from flightsim.simulate import SimulationResult, simulate
@@ -32,6 +33,8 @@ class FlightLog:
     paths: list[Path]
     defects: list[Defect]
     frames_logged: dict[str, int]
+    coverage: dict
+    defect_views: dict[str, int]
 
 
 def site_info(cfg: MissionConfig) -> SiteInfo:
@@ -75,13 +78,14 @@ def fly_and_log(
         rates=cfg.log.rates,
     )
     frames = dict.fromkeys(agents, 0)
+    flown_poses: list[np.ndarray] = []
     noise_rng = np.random.default_rng([cfg.seed, 202])
 
     def on_frame(agent: str, t: float, state: BodyState, est: NavEstimate) -> None:
         world_from_body = RigidTransform(Rotation.from_matrix(state.world_from_body), state.position_m.copy())
-        render = camera.render(
-            scene, camera.world_from_cam(world_from_body), state.omega_body_radps, noise_rng
-        )
+        world_from_cam = camera.world_from_cam(world_from_body)
+        flown_poses.append(world_from_cam.matrix())
+        render = camera.render(scene, world_from_cam, state.omega_body_radps, noise_rng)
         writer.image(agent, t, camera.encode_jpeg(render.image_rgb))
         frames[agent] += 1
 
@@ -102,4 +106,16 @@ def fly_and_log(
             structure=structure,
             plan=plan,
         )
-    return FlightLog(result=result, paths=list(writer.paths), defects=defects, frames_logged=frames)
+    poses = np.array(flown_poses).reshape(-1, 4, 4)
+    coverage = mission_coverage(
+        structure, plan, camera, poses, cfg.log.camera_rate_hz, cfg.coverage, cfg.seed
+    )
+    views = defect_views(structure, camera, poses, defects, cfg.coverage)
+    return FlightLog(
+        result=result,
+        paths=list(writer.paths),
+        defects=defects,
+        frames_logged=frames,
+        coverage=coverage,
+        defect_views=views,
+    )

@@ -145,3 +145,12 @@ class NullSink:
 
     def close(self) -> None:
         pass
+
+
+@dataclass(frozen=True)
+class HeightMeasurement:
+    """Barometric height above the take-off pad (the barometer is zeroed on the pad before take-off)."""
+
+    t: float
+    height_m: float
+    sigma_m: float

@@ -13,7 +13,9 @@ from typing import Any
 
 from aerial_common.config import load_config, spec
 from flightsim.attitude import AttitudeConfig
+from flightsim.baro import BaroConfig
 from flightsim.camera import CameraConfig
+from flightsim.coverage import CoverageConfig
 from flightsim.defects import DefectConfig
 from flightsim.eskf import EskfConfig
 from flightsim.imu import ImuConfig
@@ -76,11 +78,13 @@ class MissionConfig:
     imu: ImuConfig = spec(default_factory=ImuConfig)
     uwb: UwbConfig = spec(default_factory=UwbConfig)
     estimator: EskfConfig = spec(default_factory=EskfConfig)
+    baro: BaroConfig = spec(default_factory=BaroConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
     camera: CameraConfig = spec(default_factory=CameraConfig)
     scene: SceneConfig = spec(default_factory=SceneConfig)
     defects: DefectConfig = spec(default_factory=DefectConfig)
     log: LogConfig = spec(default_factory=LogConfig)
+    coverage: CoverageConfig = spec(default_factory=CoverageConfig)
     georeference: GeoreferenceConfig | None = None
 
     def validate(self) -> None:

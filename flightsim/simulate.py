@@ -10,6 +10,7 @@ Units SI; site frame z up; body FLU.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,7 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from aerial_common.errors import UserError
 from flightsim.attitude import AttitudeController
+from flightsim.baro import Barometer
 from flightsim.eskf import Eskf, with_imu_noise
 from flightsim.imu import Imu
 from flightsim.interfaces import AttitudeCommand, BodyState, LogSink, NavEstimate, NullSink, WindField
@@ -31,7 +34,8 @@ from flightsim.wind import make_wind
 
 F64 = NDArray[np.float64]
 
-LAND_HEIGHT_M = 0.15  # touch-down detector: within this of the ground once the reference has ended
+LAND_SPEED_MPS = 0.3  # descent after the reference's end until touch-down is detected
+LAND_TIMEOUT_S = 20.0  # disarm anyway this long after the reference ended
 
 # A frame hook receives (agent, t, true state, estimate) at the camera rate; the camera/log layer plugs in.
 
@@ -75,6 +79,7 @@ class AgentRun:
     uwb: UwbRanging
     ekf: Eskf
     wind: WindField  # each agent's own turbulence stream (one Dryden series per vehicle)
+    baro: Barometer | None = None
     t_start: float | None = None  # sim time the reference starts (armed)
     finished: bool = False
     rotor_cmd: F64 = field(default_factory=lambda: np.zeros(6))
@@ -107,13 +112,41 @@ def _initial_state(plan: AgentPlan) -> BodyState:
     return state
 
 
+class MissionCheckError(UserError):
+    """The planned mission cannot be flown safely as configured (e.g. too few UWB anchors in reach)."""
+
+
+def check_anchor_reach(
+    cfg: MissionConfig, structure: Structure, plan: MissionPlan, rate_hz: float = 1.0
+) -> None:
+    """Every planned airborne position must have `sim.min_anchors_in_reach` anchors in range and in line of
+    sight: with fewer the UWB fix is underdetermined (the paper: one anchor is often hidden by the tower)."""
+    uwb = UwbRanging(
+        cfg.uwb, np.random.default_rng(0), scene=structure.raycasting_scene if cfg.sim.nlos else None
+    )
+    need = cfg.sim.min_anchors_in_reach
+    for a in plan.agents:
+        ts = np.arange(0.0, a.reference.duration_s, 1.0 / rate_hz)
+        pos = a.reference.sample_many(ts).position_m
+        for t, p in zip(ts, pos):
+            if p[2] < 1.0:
+                continue
+            n = uwb.anchors_in_reach(p)
+            if n < need:
+                raise MissionCheckError(
+                    f"{a.name} would have only {n} UWB anchor(s) in reach at t = {t:.0f} s, position "
+                    f"({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m (need {need}): add or move anchors, or raise "
+                    f"uwb.max_range_m = {cfg.uwb.max_range_m:g}"
+                )
+
+
 def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) -> list[AgentRun]:
     root = np.random.default_rng(cfg.seed)
     streams = root.spawn(len(plan.agents))
     scene = structure.raycasting_scene if cfg.sim.nlos else None
     agents = []
     for agent_plan, rng in zip(plan.agents, streams):
-        imu_rng, uwb_rng, wind_rng = rng.spawn(3)
+        imu_rng, uwb_rng, wind_rng, baro_rng = rng.spawn(4)
         initial = _initial_state(agent_plan)
         yaw0 = float(np.arctan2(initial.world_from_body[1, 0], initial.world_from_body[0, 0]))
         agents.append(
@@ -131,6 +164,7 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
                 imu=Imu(cfg.imu, imu_rng),
                 uwb=UwbRanging(cfg.uwb, uwb_rng, scene=scene),
                 wind=make_wind(cfg.wind, wind_rng),
+                baro=Barometer(cfg.baro, baro_rng, initial.position_m[2]) if cfg.baro.enabled else None,
                 ekf=Eskf(
                     with_imu_noise(cfg.estimator, cfg.imu), cfg.uwb.anchors_array_m, initial_yaw_rad=yaw0
                 ),
@@ -140,21 +174,39 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
 
 
 class _ShiftedReference:
-    """The plan's reference on the simulation clock (it starts when the agent is armed)."""
+    """The plan's reference on the simulation clock (it starts when the agent is armed). After its end the
+    reference keeps descending at `land_speed_mps` below the pad, as an autopilot's landing does, so the
+    vehicle touches down whatever small height offset its estimate has; touch-down then disarms it."""
 
-    def __init__(self, reference, t0: float) -> None:  # noqa: ANN001 - any Reference
+    def __init__(self, reference, t0: float, land_speed_mps: float) -> None:  # noqa: ANN001 - any Reference
         self._ref = reference
         self._t0 = t0
+        self._v = land_speed_mps
 
     @property
     def duration_s(self) -> float:
         return self._ref.duration_s
 
     def sample(self, t: float):  # noqa: ANN201
-        return self._ref.sample(t - self._t0)
+        p = self._ref.sample(t - self._t0)
+        over = t - self._t0 - self._ref.duration_s
+        if over <= 0.0:
+            return p
+        pos = p.position_m.copy()
+        pos[2] -= self._v * over
+        return dataclasses.replace(p, position_m=pos, velocity_mps=np.array([0.0, 0.0, -self._v]))
 
     def sample_many(self, ts):  # noqa: ANN001, ANN201
-        return self._ref.sample_many(np.asarray(ts) - self._t0)
+        tau = np.asarray(ts) - self._t0
+        many = self._ref.sample_many(tau)
+        over = tau - self._ref.duration_s
+        if np.all(over <= 0.0):
+            return many
+        after = over > 0.0
+        pos, vel = many.position_m.copy(), many.velocity_mps.copy()
+        pos[after, 2] -= self._v * over[after]
+        vel[after] = (0.0, 0.0, -self._v)
+        return dataclasses.replace(many, position_m=pos, velocity_mps=vel)
 
 
 def simulate(
@@ -166,11 +218,13 @@ def simulate(
     progress: Callable[[float, float], None] | None = None,
     structure: Structure | None = None,
     plan: MissionPlan | None = None,
+    max_sim_s: float | None = None,
 ) -> SimulationResult:
     """Fly the whole mission in closed loop. `sink` receives every sensor sample, estimate and true state."""
     sink = sink or NullSink()
     structure = structure or build_turbine(cfg.structure)
     plan = plan or plan_mission(structure, cfg.planner)
+    check_anchor_reach(cfg, structure, plan)
     agents = build_agents(cfg, structure, plan)
 
     dt = cfg.imu.dt_s
@@ -197,6 +251,8 @@ def simulate(
                 a.nlos_ranges += int(meas.nlos)
                 a.ekf.update_range(meas)
                 sink.uwb_range(a.name, meas)
+            if a.baro is not None and (height := a.baro.measure(state)) is not None:
+                a.ekf.update_height(height)
 
             if not a.ekf.is_initialised:
                 a.rotor_cmd = np.zeros(6)
@@ -204,14 +260,14 @@ def simulate(
                 est = a.ekf.estimate()
                 if a.t_start is None and t >= cfg.sim.ground_init_s:
                     a.t_start = t
-                    refs[a.name] = _ShiftedReference(a.plan.reference, t)
+                    refs[a.name] = _ShiftedReference(a.plan.reference, t, LAND_SPEED_MPS)
                 if a.t_start is not None and not a.finished:
                     ref = refs[a.name]
                     a.command = a.mpc.update(t, est, ref)
                     gyro = imu.gyro_radps - est.gyro_bias_radps
                     a.rotor_cmd = a.attitude.update(a.command, est.world_from_body, gyro)
                     if t - a.t_start > ref.duration_s and (
-                        a.plant.on_ground or state.position_m[2] < LAND_HEIGHT_M
+                        a.plant.on_ground or t - a.t_start > ref.duration_s + LAND_TIMEOUT_S
                     ):
                         a.finished = True  # touch-down detected at the end of the reference: disarm
                         a.rotor_cmd = np.zeros(6)
@@ -233,7 +289,7 @@ def simulate(
             progress(t, cfg.sim.ground_init_s + longest)
         if all(a.finished for a in agents):
             break
-        if t > t_end_budget:
+        if t > t_end_budget or (max_sim_s is not None and t >= max_sim_s):
             break
     wall = time.perf_counter() - wall0
     return SimulationResult(cfg, structure, plan, agents, sim_time_s=t, wall_time_s=wall)

@@ -195,14 +195,16 @@ def create_database(
 
 
 def database_counts(db_path: Path) -> dict[str, int]:
+    """Table sizes; `verified_pairs` counts image pairs whose geometric verification kept inliers."""
     with pycolmap.Database.open(Path(db_path)) as db:
+        _, geometries = db.read_two_view_geometries()
         return {
             "images": int(db.num_images()),
             "cameras": int(db.num_cameras()),
             "pose_priors": int(db.num_pose_priors()),
             "keypoints": int(db.num_keypoints()),
             "matched_pairs": int(db.num_matched_image_pairs()),
-            "verified_pairs": int(db.num_verified_image_pairs()),
+            "verified_pairs": sum(len(g.inlier_matches) > 0 for g in geometries),
         }
 
 
@@ -434,6 +436,7 @@ class MapperOptions:
     min_num_matches: int = 15
     min_model_size: int = 5
     multiple_models: bool = True
+    ba_global_ratio: float = 1.1  # global BA each time the model grows by this factor (COLMAP's default)
 
 
 def incremental_map(
@@ -450,6 +453,8 @@ def incremental_map(
     po.min_num_matches = opts.min_num_matches
     po.min_model_size = opts.min_model_size
     po.multiple_models = opts.multiple_models
+    po.ba_global_frames_ratio = opts.ba_global_ratio
+    po.ba_global_points_ratio = opts.ba_global_ratio
     po.num_threads = _threads(opts.num_threads)
     po.random_seed = opts.seed
     po.extract_colors = True

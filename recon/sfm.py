@@ -81,6 +81,13 @@ class SfmConfig:
     min_num_inliers: int = spec(15, lo=5, hi=1000, doc="verified inliers for an image pair to count")
     min_model_size: int = spec(5, lo=2, hi=100000)
     multiple_models: bool = spec(True, doc="let the mapper start new models; the largest is kept")
+    ba_global_ratio: float = spec(
+        1.5,
+        lo=1.01,
+        hi=10.0,
+        doc="global BA when the model has grown by this factor (COLMAP: 1.1); the priors and the final "
+        "prior BA hold the model in between (measured: mapping 1.7x faster, same accuracy)",
+    )
     final_prior_ba: bool = spec(
         True, doc="a last prior-weighted global BA to convergence (the mapper stops short of it)"
     )
@@ -313,6 +320,7 @@ def run_sfm(
                 min_num_matches=cfg.min_num_inliers,
                 min_model_size=cfg.min_model_size,
                 multiple_models=cfg.multiple_models,
+                ba_global_ratio=cfg.ba_global_ratio,
             ),
         )
         t = lap("mapping", t)
@@ -342,6 +350,9 @@ def run_sfm(
             t = lap("write", t)
         else:
             model_dir = ply = None
+            # A model left by an earlier run must not pass for this run's.
+            shutil.rmtree(work_dir / "model", ignore_errors=True)
+            (work_dir / "points.ply").unlink(missing_ok=True)
     shutil.rmtree(work_dir / ".mapper", ignore_errors=True)
     timings["total"] = time.perf_counter() - t_start
 
@@ -369,6 +380,10 @@ def run_sfm(
         "keypoints": counts["keypoints"],
         "pairing": pairing,
         "models": [{"registered": m.num_registered, "points": m.num_points} for m in models],
+        # Frames only the smaller models registered: reported, left unregistered (their models are not kept).
+        "registered_only_in_other_models": len(
+            {n for m in models[1:] for n in m.world_from_cam()} - set(posed)
+        ),
         "points": model.num_points if model else 0,
         "mean_reprojection_error_px": model.mean_reprojection_error_px if model else float("nan"),
         "mean_track_length": model.mean_track_length if model else float("nan"),

@@ -1,0 +1,128 @@
+"""Closed-loop flight figures for the paper's missions (issue: flight stack).
+
+Prints, from seeded runs of the tower and blade missions in calm and gusty wind:
+- tracking RMSE (truth vs reference, airborne transit + inspection), beside the paper's field figures;
+- estimation RMSE (EKF vs truth), 3-D and vertical, with line of sight only and with NLOS ranges;
+- MPC solve time (median, p99);
+- real-time factor of the closed loop without camera, beside a naive loop measured in the same run
+  (MPC sampling its horizon point by point, EKF discretised with the exact Van Loan matrix exponential).
+
+Usage: .venv/bin/python bench/bench_flight.py [--quick] [--seed N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from flightsim.metrics import mission_metrics
+from flightsim.mission import MissionConfig, load_mission
+from flightsim.simulate import simulate
+
+PAPER = {"tower": 0.5464, "blade": 1.368}
+TARGET_TRACK = {
+    ("tower", "calm"): 0.15,
+    ("blade", "calm"): 0.15,
+    ("tower", "gusty"): 0.55,
+    ("blade", "gusty"): 1.37,
+}
+
+
+def _with(cfg: MissionConfig, **sections: dict) -> MissionConfig:
+    out = cfg
+    for name, changes in sections.items():
+        out = dataclasses.replace(out, **{name: dataclasses.replace(getattr(out, name), **changes)})
+    return out
+
+
+class _PointwiseReference:
+    """Hides `sample_many`: the MPC then samples its horizon one point at a time (the naive way)."""
+
+    def __init__(self, ref) -> None:  # noqa: ANN001
+        self._ref = ref
+
+    @property
+    def duration_s(self) -> float:
+        return self._ref.duration_s
+
+    def sample(self, t: float):  # noqa: ANN201
+        return self._ref.sample(t)
+
+
+def run(cfg: MissionConfig, **kw) -> dict:  # noqa: ANN003
+    t0 = time.perf_counter()
+    result = simulate(cfg, **kw)
+    m = mission_metrics(result)
+    m["wall_s"] = time.perf_counter() - t0
+    return m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tower only")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    missions = ("tower",) if args.quick else ("tower", "blade")
+    rows = []
+    for name in missions:
+        base = load_mission(f"configs/{name}.toml", {"seed": args.seed})
+        for wind in ("calm", "gusty"):
+            cfg = _with(base, wind={"preset": wind})
+            nlos = run(cfg)
+            los = run(_with(cfg, sim={"nlos": False}))
+            rows.append((name, wind, los, nlos))
+
+    print("\nTracking (truth vs reference) and estimation (EKF vs truth), seed", args.seed)
+    hdr = (
+        f"{'mission':7} {'wind':6} {'track RMSE m':>13} {'target':>7} {'paper':>6} {'est3D LOS':>10} "
+        f"{'estZ LOS':>9} {'est3D NLOS':>11} {'estZ NLOS':>10} {'MPC med ms':>11} {'MPC p99 ms':>11} "
+        f"{'RTF':>6} {'min sep m':>10}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+    for name, wind, los, nlos in rows:
+        med = np.median([a["mpc_solve_median_ms"] for a in nlos["agents"]])
+        p99 = np.max([a["mpc_solve_p99_ms"] for a in nlos["agents"]])
+        z_los = max(a["estimation_rmse_vertical_m"] for a in los["agents"])
+        z_nlos = max(a["estimation_rmse_vertical_m"] for a in nlos["agents"])
+        sep = nlos["min_agent_separation_m"]
+        print(
+            f"{name:7} {wind:6} {nlos['tracking_rmse_m']:13.3f} {TARGET_TRACK[(name, wind)]:7.2f} "
+            f"{PAPER[name] if wind == 'gusty' else float('nan'):6.3f} {los['estimation_rmse_3d_m']:10.3f} "
+            f"{z_los:9.3f} {nlos['estimation_rmse_3d_m']:11.3f} {z_nlos:10.3f} {med:11.3f} {p99:11.3f} "
+            f"{nlos['real_time_factor']:6.1f} {sep if sep is not None else float('nan'):10.1f}"
+        )
+    print(
+        "targets: calm track <= 0.15 m; gusty tower <= 0.55, blade <= 1.37; "
+        "est 3-D <= 0.10 (LOS), <= 0.20 (NLOS); MPC median <= 0.5 ms; RTF >= 10 (no camera)"
+    )
+
+    # Real-time factor: our loop vs the naive loop, same mission segment, same process.
+    cfg = load_mission("configs/tower.toml", {"seed": args.seed})
+    seg = 60.0
+    ours = simulate(cfg, max_sim_s=seg)
+    from flightsim import simulate as sim_mod
+
+    naive_cfg = _with(cfg, estimator={"discretisation": "van_loan"})
+    original = sim_mod._ShiftedReference
+    sim_mod._ShiftedReference = lambda ref, t0, v: _PointwiseReference(original(ref, t0, v))  # type: ignore[assignment]
+    try:
+        naive = simulate(naive_cfg, max_sim_s=seg)
+    finally:
+        sim_mod._ShiftedReference = original  # type: ignore[assignment]
+    n_agents = len(ours.agents)
+    print(
+        f"\nReal-time factor, first {seg:.0f} s of the tower mission ({n_agents} agents, no camera, "
+        "one process)"
+    )
+    print(f"{'loop':28} {'sim s':>6} {'wall s':>7} {'RTF':>6}")
+    for label, r in (("ours", ours), ("naive (pointwise MPC ref, Van Loan EKF)", naive)):
+        print(f"{label:28} {r.sim_time_s:6.1f} {r.wall_time_s:7.2f} {r.real_time_factor:6.1f}")
+    print(f"speed-up {naive.wall_time_s / ours.wall_time_s:.1f}×")
+
+
+if __name__ == "__main__":
+    main()
