@@ -32,7 +32,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 sample: $(STAMP)
-	$(BIN)/flightsim fly configs/tower.toml -o runs/sample-flight
+	$(BIN)/recon run sample_data/tower-sample.mcap -o runs/sample
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
