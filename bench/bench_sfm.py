@@ -47,8 +47,8 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _steps(res: SfmResult) -> dict[str, float]:
-    t = res.stats["timings_s"]
+def _steps(res: SfmResult, key: str = "timings_s") -> dict[str, float]:
+    t = res.stats[key]
     return {
         "extract": t.get("extract", 0.0),
         "match": t.get("match", 0.0) + t.get("match_spatial", 0.0) + t.get("match_sequential", 0.0),
@@ -106,36 +106,44 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) 
         f"SfM on rendered keyframes, 640x480, priors σ = {sigma_m} m per axis, "
         f"SIFT cap {max_features}, 2 threads"
     )
-    head = f"{'N':>4} {'method':<9}" + "".join(f"{s + ' s':>16}" for s in STEPS)
-    head += f"{'reg':>6}{'models':>8}{'pairs':>7}{'reproj px':>10}{'RMSE m':>9}{'median m':>9}{'max m':>8}"
-    print(head)
+    print(
+        f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'pairs':>7}{'points':>8}{'reproj px':>10}"
+        f"{'RMSE m':>9}{'median m':>9}{'max m':>8}"
+    )
     for count, res, ids in rows:
         for name in ("baseline", "ours"):
             r = res[name]
             e = pose_errors(r.frames, truth, "refined")
-            st = _steps(r)
             models = "/".join(str(m["registered"]) for m in r.stats["models"]) or "-"
-            line = f"{count:>4} {name:<9}" + "".join(f"{st[s]:>16.2f}" for s in STEPS)
-            line += f"{r.num_registered:>6}{models:>8}{r.stats['pairing']['verified_pairs']:>7}"
-            line += f"{r.stats['mean_reprojection_error_px']:>10.3f}"
-            line += f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
-            print(line)
+            pairs = r.stats["pairing"]["verified_pairs"]
+            print(
+                f"{count:>4} {name:<9}{r.num_registered:>11}{models:>8}{pairs:>7}"
+                f"{r.stats['points']:>8}{r.stats['mean_reprojection_error_px']:>10.3f}"
+                f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
+            )
         p = pose_errors(res["ours"].frames, truth, "prior", frame_ids=ids)
         print(
-            f"{count:>4} {'priors':<9}"
-            + " " * (16 * len(STEPS) + 21 + 10)
-            + f"{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}{p.centre_max_m:>8.3f}"
+            f"{count:>4} {'priors':<9}{'':>44}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
+            f"{p.centre_max_m:>8.3f}"
         )
-    print()
-    print("time ratio baseline / ours")
-    print(f"{'N':>4}" + "".join(f"{s:>16}" for s in ("match", "match+map", "total")))
-    for count, res, _ in rows:
-        b, o = _steps(res["baseline"]), _steps(res["ours"])
-        mm_b = b["match"] + b["mapping"] + b["align/final BA"]
-        mm_o = o["match"] + o["mapping"] + o["align/final BA"]
-        print(
-            f"{count:>4}{b['match'] / o['match']:>16.2f}{mm_b / mm_o:>16.2f}{b['total'] / o['total']:>16.2f}"
-        )
+    for key, label in (("timings_s", "wall time"), ("cpu_s", "CPU time, all threads")):
+        print()
+        print(f"{label} per sub-step, s")
+        print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>16}" for s in STEPS))
+        for count, res, _ in rows:
+            for name in ("baseline", "ours"):
+                st = _steps(res[name], key)
+                print(f"{count:>4} {name:<9}" + "".join(f"{st[s]:>16.2f}" for s in STEPS))
+        print(f"ratio baseline / ours ({label})")
+        print(f"{'N':>4}" + "".join(f"{s:>16}" for s in ("match", "match+map", "total")))
+        for count, res, _ in rows:
+            b, o = _steps(res["baseline"], key), _steps(res["ours"], key)
+            mm_b = b["match"] + b["mapping"] + b["align/final BA"]
+            mm_o = o["match"] + o["mapping"] + o["align/final BA"]
+            print(
+                f"{count:>4}{b['match'] / o['match']:>16.2f}{mm_b / mm_o:>16.2f}"
+                f"{b['total'] / o['total']:>16.2f}"
+            )
     print(f"peak RSS {_peak_rss_mib():.0f} MiB (ru_maxrss, whole process)")
 
 

@@ -259,12 +259,16 @@ def run_sfm(
     names = _check_inputs(frames, image_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     db_path = work_dir / "database.db"
+    # Wall time, and CPU time of the whole process (all threads): on a shared machine the CPU time
+    # is the steadier measure of the work done.
     timings: dict[str, float] = {}
-    t_start = time.perf_counter()
+    cpu: dict[str, float] = {}
+    t_start, c_start = time.perf_counter(), time.process_time()
 
-    def lap(step: str, t0: float) -> float:
-        t1 = time.perf_counter()
-        timings[step] = t1 - t0
+    def lap(step: str, t0: tuple[float, float]) -> tuple[float, float]:
+        t1 = (time.perf_counter(), time.process_time())
+        timings[step] = t1[0] - t0[0]
+        cpu[step] = t1[1] - t0[1]
         return t1
 
     centres = np.array([f.centre_prior_m for f in frames])
@@ -274,7 +278,7 @@ def run_sfm(
     images = [colmap.ImageSpec(n, ci, c, cov) for n, ci, c, cov in zip(names, cam_index, centres, covs)]
     pairing: dict[str, Any] = {"mode": cfg.pairing}
     with colmap.colmap_log(log_path):
-        t = time.perf_counter()
+        t = (t_start, c_start)
         colmap.create_database(db_path, cam_specs, images)
         t = lap("database", t)
         colmap.extract_sift(
@@ -355,6 +359,7 @@ def run_sfm(
             (work_dir / "points.ply").unlink(missing_ok=True)
     shutil.rmtree(work_dir / ".mapper", ignore_errors=True)
     timings["total"] = time.perf_counter() - t_start
+    cpu["total"] = time.process_time() - c_start
 
     posed = model.world_from_cam() if model is not None else {}
     out_frames, d_pos, d_rot = [], [], []
@@ -389,6 +394,7 @@ def run_sfm(
         "mean_track_length": model.mean_track_length if model else float("nan"),
         "refined_minus_prior": {"position_m": _summary(d_pos), "rotation_deg": _summary(d_rot)},
         "timings_s": timings,
+        "cpu_s": cpu,
         "config": to_dict(cfg),
     }
     stats_path = work_dir / "sfm_stats.json"
