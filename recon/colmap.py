@@ -38,6 +38,7 @@ __all__ = [
     "Similarity",
     "SparseModel",
     "camera_from_opencv",
+    "opencv_K_from_camera",
     "self_calibration_camera",
     "colmap_log",
     "create_database",
@@ -46,6 +47,7 @@ __all__ = [
     "match_pairs",
     "match_exhaustive",
     "database_counts",
+    "keypoint_counts",
     "incremental_map",
     "read_model",
 ]

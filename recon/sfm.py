@@ -88,6 +88,8 @@ class SfmConfig:
         doc="global BA when the model has grown by this factor (COLMAP: 1.1); the priors and the final "
         "prior BA hold the model in between (measured: mapping 1.7x faster, same accuracy)",
     )
+    prior_gate_m: float = spec(1.0, lo=0.01, hi=1e6, doc="refined centre farther than this and ...")
+    prior_gate_sigma: float = spec(8.0, lo=1.0, hi=1000.0, doc="... this many prior σ from the UWB: rejected")
     final_prior_ba: bool = spec(
         True, doc="a last prior-weighted global BA to convergence (the mapper stops short of it)"
     )
@@ -250,6 +252,14 @@ def _json_ready(x: Any) -> Any:
 # --------------------------------------------------------------------------- the stage
 
 
+def _agrees_with_prior(f: FrameRecord, world_from_cam: np.ndarray, cfg: SfmConfig) -> bool:
+    """The refined camera centre lies within max(prior_gate_m, prior_gate_sigma·σ) of the UWB prior."""
+    cov = f.position_cov_prior
+    sigma = cfg.prior_sigma_m if cov is None else float(np.sqrt(max(np.trace(np.asarray(cov)) / 3.0, 0.0)))
+    gate = max(cfg.prior_gate_m, cfg.prior_gate_sigma * max(sigma, cfg.prior_sigma_floor_m))
+    return float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3] - f.centre_prior_m)) <= gate
+
+
 def run_sfm(
     frames: Sequence[FrameRecord], image_dir: Path, work_dir: Path, cfg: SfmConfig, log_path: Path | None
 ) -> SfmResult:
@@ -363,7 +373,14 @@ def run_sfm(
 
     posed = model.world_from_cam() if model is not None else {}
     out_frames, d_pos, d_rot = [], [], []
+    disagree = 0
     for f, n in zip(frames, names):
+        if n in posed and georeg == "pose_priors" and not _agrees_with_prior(f, posed[n], cfg):
+            # Registered far from where the UWB says the camera was: a wrong registration (repetitive,
+            # symmetric structure) is worse than none. The frame keeps its UWB pose.
+            disagree += 1
+            out_frames.append(f.replace(status="unregistered", world_from_cam_refined=None))
+            continue
         if n in posed:
             refined = posed[n] if georeg != "none" else None
             out_frames.append(f.replace(status="registered", world_from_cam_refined=refined))
@@ -375,8 +392,9 @@ def run_sfm(
 
     stats: dict[str, Any] = {
         "frames": len(frames),
-        "registered": len(posed),
-        "unregistered": len(frames) - len(posed),
+        "registered": len(posed) - disagree,
+        "unregistered": len(frames) - len(posed) + disagree,
+        "rejected_prior_disagreement": disagree,
         "georegistration": georeg,
         "metric": georeg != "none",
         "alignment": alignment,
