@@ -148,3 +148,16 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames():
     views = defect_views(build_turbine(cfg.structure), camera, np.array(poses), defects, cfg.coverage)
     assert len(views) == len(defects) > 0
     assert min(views.values()) >= 2, views
+
+
+def test_fly_log_is_byte_identical_for_a_seed(tmp_path):
+    import hashlib
+
+    cfg = _tiny(tmp_path, "[sim]\nground_init_s = 1.0\n")
+    digests = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        res = runner.invoke(app, ["fly", str(cfg), "-o", str(out), "--no-plots"])
+        assert res.exit_code == 0, res.output
+        digests.append(hashlib.sha256((out / "mission.mcap").read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
