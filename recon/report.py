@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
+import resource
 from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -147,6 +148,8 @@ def build_report(
         "truth": truth,
         "timings_s": timings,
         "sfm_timings_s": sfm.get("timings_s", {}),
+        # Peak resident memory of this process (the stages that ran in it; COLMAP runs in-process).
+        "peak_memory_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "outputs": _outputs(layout),
         "warnings": [w for s, r in stage_reports.items() if s != "report" for w in r.get("warnings", [])],
     }
@@ -352,7 +355,10 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
         parts.append(tt)
     tim = report.get("timings_s", {})
     if tim:
-        parts.append(Text("time: " + ", ".join(f"{k} {_f(v, ' s', digits=1)}" for k, v in tim.items())))
+        line = "time: " + ", ".join(f"{k} {_f(v, ' s', digits=1)}" for k, v in tim.items())
+        if report.get("peak_memory_mib"):
+            line += f"; peak memory {report['peak_memory_mib']:.0f} MiB"
+        parts.append(Text(line))
     if run_dir is not None:
         outs = [v for v in report.get("outputs", {}).values() if v]
         plots = [f"report/{p}" for p in report.get("plots", [])]
