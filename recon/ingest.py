@@ -47,7 +47,7 @@ from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam, skew
 from recon import mcap_reader as mr
-from recon.frames import FrameRecord, atomic_write_bytes, write_frames_json
+from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
 
 F64 = NDArray[np.float64]
@@ -639,7 +639,7 @@ def _publish(
     """Put the stage's artifacts in place: the images first (one sync makes every file durable before the
     directory is renamed in), then the tables; artifacts a previous run left and this one lacks go."""
     os.sync()
-    _replace_dir(images_tmp, layout.images_dir)
+    replace_dir(images_tmp, layout.images_dir)
     write_frames_json(layout.ingest_frames, frames)
     layout.write_json(
         layout.site_json, site_md if site_md is not None else {"anchors_m": {}, "present": False}
@@ -655,15 +655,6 @@ def _publish(
         )
     else:
         layout.truth_json.unlink(missing_ok=True)
-
-
-def _replace_dir(tmp: Path, final: Path) -> None:
-    old = final.with_name(f".{final.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _site(

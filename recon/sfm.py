@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
 from recon import colmap
-from recon.frames import FrameRecord, atomic_write_text, image_name, rotation_difference_deg
+from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir, rotation_difference_deg
 
 F64 = NDArray[np.float64]
 Georegistration = Literal["pose_priors", "sim3", "none"]
@@ -208,15 +208,6 @@ def sequential_pairs(
 # --------------------------------------------------------------------------- artifacts
 
 
-def _replace_dir(tmp: Path, final: Path) -> None:
-    old = final.with_name(f".{final.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
-
-
 def _write_model(model: colmap.SparseModel, work_dir: Path, text: bool) -> tuple[Path, Path]:
     model_dir, ply = work_dir / "model", work_dir / "points.ply"
     tmp = work_dir / ".model.tmp"
@@ -225,7 +216,7 @@ def _write_model(model: colmap.SparseModel, work_dir: Path, text: bool) -> tuple
     model.write(tmp, text=text)
     ply_tmp = work_dir / ".points.ply.tmp"
     model.export_ply(ply_tmp)
-    _replace_dir(tmp, model_dir)
+    replace_dir(tmp, model_dir)
     os.replace(ply_tmp, ply)
     return model_dir, ply
 
