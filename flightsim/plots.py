@@ -27,8 +27,10 @@ def _atomic_save(fig: plt.Figure, path: Path) -> Path:
 def plot_paths(result: SimulationResult, path: Path) -> Path:
     fig = plt.figure(figsize=(8, 8))
     ax = fig.add_subplot(projection="3d")
-    pts, _, _ = result.structure.sample_surface(1.0, np.random.default_rng(0))
-    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="0.75", alpha=0.4)
+    pts, _, _ = result.structure.sample_surface(0.5, np.random.default_rng(0))
+    top = max(float(np.nanmax(a.track.arrays()["truth"][:, 2])) for a in result.agents) + 5.0
+    pts = pts[pts[:, 2] <= top]  # the structure up to just above the flight, for scale
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.45", alpha=0.5)
     for i, a in enumerate(result.agents):
         tr = a.track.arrays()
         c = COLOURS[i % len(COLOURS)]
@@ -51,6 +53,11 @@ def plot_paths(result: SimulationResult, path: Path) -> Path:
             linewidth=0.6,
             alpha=0.7,
         )
+    lo, hi = np.min(pts, axis=0), np.max(pts, axis=0)
+    for a in result.agents:
+        tru = a.track.arrays()["truth"]
+        lo, hi = np.minimum(lo, np.nanmin(tru, axis=0)), np.maximum(hi, np.nanmax(tru, axis=0))
+    ax.set_box_aspect(hi - lo)  # metres the same on every axis, as in the paper's figures
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
