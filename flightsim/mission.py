@@ -7,6 +7,7 @@ and documented in one place, next to the code that uses them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,6 @@ class SimConfig:
     ground_init_s: float = spec(
         3.0, lo=0.5, hi=60.0, doc="time on the pad, rotors idle, while the EKF initialises"
     )
-    settle_s: float = spec(2.0, lo=0.0, hi=60.0, doc="time after the last landing before the run ends")
     record_rate_hz: float = spec(20.0, lo=1.0, hi=100.0, doc="rate of the metrics/plot time series")
     nlos: bool = spec(True, doc="UWB non-line-of-sight bias from the structure mesh (off: free space)")
     min_anchors_in_reach: int = spec(3, lo=3, hi=16, doc="planned path must see at least this many anchors")
@@ -90,8 +90,6 @@ class MissionConfig:
     def validate(self) -> None:
         vfov = self.camera.vfov_deg
         if self.camera.fy_px is not None:
-            import math
-
             vfov = math.degrees(2 * math.atan(self.camera.height / (2 * self.camera.fy_px)))
         if abs(self.planner.camera_aperture_deg - vfov) > 0.5:
             raise ValueError(

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.errors import UserError
+from aerial_common.frames import rot_z, yaw_of
 from flightsim.attitude import AttitudeController
 from flightsim.baro import Barometer
 from flightsim.eskf import Eskf, with_imu_noise
@@ -107,8 +108,7 @@ def _initial_state(plan: AgentPlan) -> BodyState:
     first = plan.reference.sample(0.0)
     state = BodyState(t=0.0)
     state.position_m = np.array([first.position_m[0], first.position_m[1], 0.0])
-    c, s = np.cos(first.yaw_rad), np.sin(first.yaw_rad)
-    state.world_from_body = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    state.world_from_body = rot_z(first.yaw_rad)
     return state
 
 
@@ -148,7 +148,7 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
     for agent_plan, rng in zip(plan.agents, streams):
         imu_rng, uwb_rng, wind_rng, baro_rng = rng.spawn(4)
         initial = _initial_state(agent_plan)
-        yaw0 = float(np.arctan2(initial.world_from_body[1, 0], initial.world_from_body[0, 0]))
+        yaw0 = yaw_of(initial.world_from_body)
         agents.append(
             AgentRun(
                 name=agent_plan.name,
@@ -231,7 +231,7 @@ def simulate(
     record_every = max(int(round(1.0 / (cfg.sim.record_rate_hz * dt))), 1)
     frame_every = max(int(round(1.0 / (frame_rate_hz * dt))), 1) if frame_rate_hz > 0 and frame_hook else 0
     longest = max(a.plan.reference.duration_s for a in agents)
-    t_end_budget = cfg.sim.ground_init_s + longest + cfg.sim.settle_s + 60.0  # EKF init may delay arming
+    t_end_budget = cfg.sim.ground_init_s + longest + LAND_TIMEOUT_S + 60.0  # EKF init may delay arming
     refs: dict[str, _ShiftedReference] = {}
 
     wall0 = time.perf_counter()
@@ -300,7 +300,7 @@ def _record(a: AgentRun, t: float, state: BodyState, est: NavEstimate, ref: _Shi
     tr.t.append(t)
     tr.truth.append(state.position_m.copy())
     tr.estimate.append(est.position_m.copy())
-    tr.yaw_truth.append(float(np.arctan2(state.world_from_body[1, 0], state.world_from_body[0, 0])))
+    tr.yaw_truth.append(yaw_of(state.world_from_body))
     tr.sigma_position.append(np.sqrt(np.diag(est.covariance)[:3]))
     if ref is None:
         tr.reference.append(state.position_m.copy() * np.nan)
