@@ -49,6 +49,7 @@ from aerial_common.frames import RigidTransform, body_from_cam, skew
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
+from recon.trajectories import AgentTrajectory, trajectories_doc
 
 F64 = NDArray[np.float64]
 Advance = Callable[[int], None]
@@ -98,6 +99,7 @@ class AgentSource:
     pose_topic: str | None
     pose_schema: str | None
     truth_topic: str | None  # simulated logs only
+    path_topic: str | None = None  # the planned path (PosesInFrame / nav_msgs/Path), for review
 
     def to_dict(self) -> dict[str, Any]:
         return {k: str(v) if isinstance(v, Path) else v for k, v in self.__dict__.items()}
@@ -198,6 +200,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
     else:
         calibs = index.of_kind(mr.KIND_CALIBRATION)
     calibs = [c for c in calibs if c.count > 0 and c.kind == mr.KIND_CALIBRATION]
+    paths = [c for c in index.of_kind(mr.KIND_PATH) if c.count > 0 and not _is_truth(c.topic)]
     truth_on = index.metadata.get(lc.METADATA_GROUND_TRUTH, {}).get("ground_truth") == "true"
     recorded = _recording_agents(index)
 
@@ -206,6 +209,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
         ns = _namespace(img.topic)
         pose = _pick(img.topic, poses, single, lambda c: mr.pose_rank(c.schema_name))
         calib = _pick(img.topic, calibs, single, lambda c: 0)
+        planned = _pick(img.topic, paths, single, lambda c: 0)
         if ns and (not single or (pose and _namespace(pose.topic) == ns) or ns in recorded):
             agent = ns
         elif len(recorded) == 1:
@@ -228,6 +232,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
                 pose_topic=pose.topic if pose else None,
                 pose_schema=pose.schema_name if pose else None,
                 truth_topic=truth,
+                path_topic=planned.topic if planned else None,
             )
         )
     names = [s.agent for s in out]
@@ -509,6 +514,7 @@ class _AgentData:
     poses: list[mr.PoseMsg] = field(default_factory=list)
     pose_transforms: dict[str, list[mr.TransformMsg]] = field(default_factory=lambda: defaultdict(list))
     truth: list[mr.PoseMsg] = field(default_factory=list)
+    planned: mr.PathMsg | None = None  # the latest plan
 
 
 def _resolve_agent_names(
@@ -610,7 +616,22 @@ def ingest(
         raise InputFileError(f"{paths[0]}: no usable frames (every image undecodable or without a pose)")
 
     has_truth = bool(truth_poses)
+    tracks = []
+    for a in agents:
+        if a.source.agent not in {f.agent for f in frames}:
+            continue
+        track = _pose_track(a) if has_priors else None
+        tracks.append(
+            AgentTrajectory(
+                a.source.agent,
+                None if track is None else track.t_ns,
+                None if track is None else track.position_m,
+                None if track is None else track.rotation.as_quat(),
+                None if a.planned is None else a.planned.positions_m,
+            )
+        )
     _publish(layout, tmp, frames, site_md, structure, truth_poses if has_truth else None, defects)
+    layout.write_json(layout.trajectories_json, trajectories_doc(tracks, t0_ns))
     report = {
         "logs": log_reports,
         "agents": agent_reports,
@@ -703,6 +724,7 @@ def _read_log(
     by_calib = defaultdict(list)
     by_pose = defaultdict(list)
     by_truth = defaultdict(list)
+    by_path = defaultdict(list)
     for ad in data.values():
         s = ad.source
         if s.calibration_topic:
@@ -711,8 +733,10 @@ def _read_log(
             by_pose[s.pose_topic].append(ad)
         if s.truth_topic and cfg.read_ground_truth:
             by_truth[s.truth_topic].append(ad)
+        if s.path_topic:
+            by_path[s.path_topic].append(ad)
     stat_topics = set(static_topics(index))
-    topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | stat_topics
+    topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | set(by_path) | stat_topics
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
     with mr.McapLog(path) as log:
@@ -750,6 +774,10 @@ def _read_log(
             elif isinstance(m, mr.TransformMsg):
                 for ad in by_pose.get(m.topic, ()):
                     ad.pose_transforms[m.child_frame_id].append(m)
+            elif isinstance(m, mr.PathMsg):
+                for ad in by_path.get(m.topic, ()):
+                    if ad.planned is None or m.log_ns >= ad.planned.log_ns:
+                        ad.planned = m
         rr = log.read_report
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
         dfs: list[dict[str, Any]] = []

@@ -119,6 +119,11 @@ class RunLayout:
         """Ground truth from a simulated log (true camera poses per frame id, defects). Scoring only."""
         return self.stage_dir("ingest") / "truth.json"
 
+    @property
+    def trajectories_json(self) -> Path:
+        """Per agent: the planned path and the UWB-estimated poses (site frame, m), for review."""
+        return self.stage_dir("ingest") / "trajectories.json"
+
     # --- keyframes, enhance ---------------------------------------------------------------------------
     @property
     def keyframes_frames(self) -> Path:
@@ -154,6 +159,51 @@ class RunLayout:
     @property
     def sfm_frames(self) -> Path:
         return self.sfm_dir / "frames.json"
+
+    # --- dense ----------------------------------------------------------------------------------------
+    @property
+    def dense_dir(self) -> Path:
+        return self.root / "dense"
+
+    @property
+    def dense_workspace(self) -> Path:
+        """COLMAP dense workspace: images/ (undistorted), sparse/, stereo/{depth_maps,normal_maps}/."""
+        return self.dense_dir / "workspace"
+
+    @property
+    def fused_ply(self) -> Path:
+        """The fused dense point cloud (site frame, m) with normals and colours."""
+        return self.dense_dir / "fused.ply"
+
+    @property
+    def mesh_ply(self) -> Path:
+        """The cleaned surface mesh (site frame, m)."""
+        return self.dense_dir / "mesh.ply"
+
+    @property
+    def web_mesh(self) -> Path:
+        """A decimated copy of the mesh for the browser (binary glTF, site frame, m)."""
+        return self.dense_dir / "mesh_web.glb"
+
+    @property
+    def eval_json(self) -> Path:
+        """Accuracy / completeness / F-score of the dense cloud and mesh against the true surface."""
+        return self.dense_dir / "eval.json"
+
+    # --- review (inspectors' work: never removed by recon, not even by --force) -------------------------
+    @property
+    def review_dir(self) -> Path:
+        return self.root / "review"
+
+    @property
+    def defects_db(self) -> Path:
+        """The inspectors' defects (SQLite, WAL): the one file in a run that recon never rewrites."""
+        return self.review_dir / "defects.sqlite"
+
+    @property
+    def exports_dir(self) -> Path:
+        """Where `recon export` and the viewer's export button write (names cannot leave this folder)."""
+        return self.root / "exports"
 
     # --- report ---------------------------------------------------------------------------------------
     @property

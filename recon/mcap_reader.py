@@ -77,6 +77,7 @@ KIND_RAW_IMAGE = "raw_image"  # uncompressed pixels
 KIND_CALIBRATION = "calibration"
 KIND_POSE = "pose"
 KIND_TRANSFORM = "transform"
+KIND_PATH = "path"  # a planned path: a list of poses in one message
 
 _SCHEMA_KINDS: dict[str, str] = {
     "foxglove.CompressedImage": KIND_IMAGE,
@@ -93,6 +94,8 @@ _SCHEMA_KINDS: dict[str, str] = {
     "foxglove.FrameTransforms": KIND_TRANSFORM,
     "tf2_msgs/TFMessage": KIND_TRANSFORM,
     "geometry_msgs/TransformStamped": KIND_TRANSFORM,
+    "foxglove.PosesInFrame": KIND_PATH,
+    "nav_msgs/Path": KIND_PATH,
 }
 # Preference among pose sources of one agent: a covariance beats none, a pose message beats a transform.
 _POSE_RANK = {
@@ -248,6 +251,18 @@ class TransformMsg:
 
 
 @dataclass(frozen=True)
+class PathMsg:
+    """A path (planned route): poses of the body in `frame_id`, in order."""
+
+    topic: str
+    log_ns: int
+    stamp_ns: int
+    frame_id: str
+    positions_m: F64  # (N, 3)
+    q_xyzw: F64  # (N, 4)
+
+
+@dataclass(frozen=True)
 class BadMsg:
     """A message that did not decode; `kind` is what its channel should have carried."""
 
@@ -257,7 +272,7 @@ class BadMsg:
     reason: str
 
 
-LogMessage = ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | BadMsg
+LogMessage = ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | PathMsg | BadMsg
 
 
 @dataclass
@@ -410,6 +425,12 @@ def _normalise(topic: str, schema: str, log_ns: int, msg: Any) -> list[LogMessag
         pose = _g(msg, "pose")
         p, q = _vec3(_g(pose, "position")), _quat(_g(pose, "orientation"))
         return [PoseMsg(topic, log_ns, t, _frame(msg), "", p, q, None)]
+    if schema in ("foxglove.PosesInFrame", "nav_msgs/Path"):
+        # Foxglove lists poses; nav_msgs/Path lists PoseStamped (each with its own header).
+        poses = [_g(ps, "pose", ps) if schema == "nav_msgs/Path" else ps for ps in _g(msg, "poses")]
+        pos = np.array([_vec3(_g(ps, "position")) for ps in poses], dtype=float).reshape(-1, 3)
+        quat = np.array([_quat(_g(ps, "orientation")) for ps in poses], dtype=float).reshape(-1, 4)
+        return [PathMsg(topic, log_ns, t, _frame(msg), pos, quat)]
     if schema in ("foxglove.FrameTransforms", "tf2_msgs/TFMessage"):
         out: list[LogMessage] = []
         for tf in _g(msg, "transforms"):

@@ -138,6 +138,8 @@ def write_mission_log(
                 log.camera_calibration(a, 0.0, *camera)
             if extrinsic:
                 log.camera_extrinsic(a, EXTRINSIC)
+            plan_xyz = np.column_stack([np.linspace(0, 4, 9), np.full(9, 1.0 + len(a)), np.linspace(1, 3, 9)])
+            log.planned_path(a, 0.0, plan_xyz, np.zeros(9))
         events = sorted(
             [(k * pose_dt_s, 0, k) for k in range(n_pose)] + [(t, 1, k) for k, t in enumerate(img_t)]
         )
@@ -254,6 +256,22 @@ def test_site_structure_and_truth(two_agents) -> None:
             got = np.asarray(truth["world_from_cam"][f"{a}/{k:06d}"])
             np.testing.assert_allclose(got, expected_world_from_cam(i, t, truth=True), atol=1e-9)
     assert out.report["ground_truth"] and out.report["frames"] == len(out.frames)
+
+
+def test_trajectories_keep_the_plan_and_the_estimate(two_agents) -> None:
+    log, layout, _ = two_agents
+    doc = json.loads(layout.trajectories_json.read_text())
+    assert doc["frame"] == "site" and sorted(doc["agents"]) == log.agents
+    for i, a in enumerate(log.agents):
+        planned = np.asarray(doc["agents"][a]["planned"]["position_m"])
+        np.testing.assert_allclose(planned[:, 1], 1.0 + len(a), atol=1e-6)
+        assert planned.shape == (9, 3) and planned[-1, 0] == pytest.approx(4.0, abs=1e-6)
+        est = doc["agents"][a]["estimated"]
+        t = np.asarray(est["t_s"])
+        # Thinned to <= 5 Hz (poses at 10 Hz); the last pose is always kept.
+        assert len(t) >= 3 and np.all(np.diff(t[:-1]) >= 0.2 - 1e-6) and t[-1] == pytest.approx(2.1)
+        for tk, pk in zip(t, est["position_m"]):
+            np.testing.assert_allclose(pk, body_pose(i, tk)[0], atol=1e-3)
 
 
 def test_time_offset_shifts_the_pose_lookup(tmp_path: Path) -> None:
