@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: sample test setup lint clean
+.PHONY: sample test setup lint clean browser
 
 setup: $(STAMP)
 
@@ -38,8 +38,23 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-test: lint
-	$(BIN)/pytest
+# The browser tests drive Debian's chromium with Playwright (playwright cannot download a browser offline).
+CHROMIUM ?= /usr/bin/chromium
+browser:
+	@if [ ! -x "$(CHROMIUM)" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing chromium for the browser tests with apt-get"; \
+	    (apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null)) || \
+	     echo "warning: could not install chromium; the browser tests will be skipped"; \
+	  else \
+	    echo "warning: $(CHROMIUM) is missing: the browser tests will be skipped."; \
+	    echo "         fix: sudo apt-get install chromium   (or set CHROMIUM=/path/to/chromium)"; \
+	  fi; \
+	fi
+
+test: lint browser
+	AERIAL_CHROMIUM=$(CHROMIUM) $(BIN)/pytest
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
