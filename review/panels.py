@@ -1,0 +1,71 @@
+"""Small panels: the layer toggles (shared by every tab, like the nodes they switch) and the export buttons
+(per tab: the download goes to the tab that asked).
+
+Exports call review.export.export_bytes, the same function as `recon export`; a UserError from it (for example
+GeoJSON without a georeference) becomes a notification in the tab, never an exit.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import viser
+
+from aerial_common.errors import UserError
+from review.scene import StaticScene
+
+if TYPE_CHECKING:
+    from review.app import Session
+
+FORMAT_LABELS = {"csv": "CSV table", "geojson": "GeoJSON (WGS84)", "json": "JSON", "html": "HTML report"}
+
+
+def populate_layers(gui: viser.GuiApi, st: StaticScene) -> dict[str, viser.GuiCheckboxHandle]:
+    boxes: dict[str, viser.GuiCheckboxHandle] = {}
+
+    def toggle(box: viser.GuiCheckboxHandle, nodes: list[object]) -> None:
+        box.on_update(lambda _: [setattr(n, "visible", box.value) for n in nodes])
+
+    with gui.add_folder("Layers", expand_by_default=False):
+        layers: list[tuple[str, list[object], bool]] = [
+            (f"Model ({st.model_kind})", [st.model] if st.model is not None else [], True),
+            ("Approximate structure", [st.structure] if st.structure is not None else [], True),
+            ("Planned paths", st.paths.get("planned", []), False),
+            ("UWB-estimated paths", st.paths.get("estimated", []), True),
+            ("Refined (SfM) paths", st.paths.get("refined", []), True),
+            ("UWB anchors", st.anchors, True),
+            ("Keyframe frustums", list(st.frustums.values()), True),
+        ]
+        for label, nodes, on in layers:
+            if not nodes:
+                continue
+            box = gui.add_checkbox(label, on)
+            for n in nodes:
+                n.visible = on  # type: ignore[attr-defined]
+            toggle(box, nodes)
+            boxes[label] = box
+    return boxes
+
+
+def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiButtonHandle]:
+    from review import export
+
+    buttons: dict[str, viser.GuiButtonHandle] = {}
+    with gui.add_folder("Export", expand_by_default=False):
+        for fmt in export.FORMATS:
+            b = gui.add_button(FORMAT_LABELS.get(fmt, fmt), icon=viser.Icon.DOWNLOAD)
+            b.on_click(lambda _, fmt=fmt: download(session, fmt))
+            buttons[fmt] = b
+    return buttons
+
+
+def download(session: Session, fmt: str) -> tuple[str, bytes] | None:
+    from review import export
+
+    try:
+        name, data = export.export_bytes(session.app.data.layout, fmt)
+    except UserError as exc:
+        session.notify(f"{fmt} export failed", str(exc), error=True)
+        return None
+    session.send_file(name, data)
+    return name, data
