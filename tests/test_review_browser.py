@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import time
 from pathlib import Path
 
@@ -19,8 +20,12 @@ from PIL import Image
 
 from review.app import ReviewApp, Session
 
-CHROMIUM = Path("/usr/bin/chromium")
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian chromium at /usr/bin/chromium")
+# The Makefile passes the browser it found or installed (Debian chromium by default).
+CHROMIUM = Path(os.environ.get("AERIAL_CHROMIUM", "/usr/bin/chromium"))
+pytestmark = pytest.mark.skipif(
+    not CHROMIUM.exists(),
+    reason=f"needs chromium at {CHROMIUM} (make test installs it: apt-get install chromium)",
+)
 SOFTWARE_GL = [
     "--use-gl=angle",
     "--use-angle=swiftshader-webgl",
