@@ -303,7 +303,8 @@ class ReviewApp:
             self.surface,
             max_angle_deg=self.config.max_view_angle_deg,
         )
-        return obs, visibility.best_view(obs)
+        # The same scoring as the exports (with the image-centre term), so both name the same best view.
+        return obs, visibility.best_view(obs, list(self.data.frames))
 
     def crop(self, obs: Observation) -> np.ndarray:
         return visibility.crop(

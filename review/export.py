@@ -45,7 +45,7 @@ import numpy as np
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.logcontract import SITE_FRAME, Georeference
-from recon.frames import FrameRecord, atomic_write_bytes, atomic_write_text, replace_dir
+from recon.frames import UMASK, FrameRecord, atomic_write_bytes, atomic_write_text, replace_dir
 from recon.layout import RunLayout
 from review import geo
 from review.records import DefectRecord, Observation
@@ -552,6 +552,7 @@ def export_defects(
     if fmt == "csv":
         final = export_path(layout, crops_dir)
         tmp = Path(tempfile.mkdtemp(prefix=f".{crops_dir}.", dir=target.parent))
+        tmp.chmod(0o777 & ~UMASK)  # mkdtemp makes it private; a shared report's crops must stay readable
         try:
             for fname, blob in extra.items():
                 (tmp / fname).write_bytes(blob)

@@ -17,7 +17,13 @@ from review.scene import StaticScene
 if TYPE_CHECKING:
     from review.app import Session
 
-FORMAT_LABELS = {"csv": "CSV table", "geojson": "GeoJSON (WGS84)", "json": "JSON", "html": "HTML report"}
+FORMAT_LABELS = {
+    "csv": "CSV table",
+    "geojson": "GeoJSON (WGS84)",
+    "json": "JSON",
+    "html": "HTML report",
+    "revisit": "Revisit waypoints",
+}
 
 
 def populate_layers(gui: viser.GuiApi, st: StaticScene) -> dict[str, viser.GuiCheckboxHandle]:
@@ -52,7 +58,7 @@ def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiB
 
     buttons: dict[str, viser.GuiButtonHandle] = {}
     with gui.add_folder("Export", expand_by_default=False):
-        for fmt in export.FORMATS:
+        for fmt in (*export.FORMATS, export.REVISIT):
             b = gui.add_button(FORMAT_LABELS.get(fmt, fmt), icon=viser.Icon.DOWNLOAD)
             b.on_click(lambda _, fmt=fmt: download(session, fmt))
             buttons[fmt] = b
@@ -63,7 +69,9 @@ def download(session: Session, fmt: str) -> tuple[str, bytes] | None:
     from review import export
 
     try:
-        name, data = export.export_bytes(session.app.data.layout, fmt)
+        # What the viewer holds already (frames, the pick surface): a download does not reload the run.
+        loaded = export.Loaded(frames=list(session.app.data.frames), surface=session.app.surface)
+        name, data = export.export_bytes(session.app.data.layout, fmt, loaded=loaded)
     except UserError as exc:
         session.notify(f"{fmt} export failed", str(exc), error=True)
         return None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from aerial_common.frames import (
@@ -55,3 +57,12 @@ def test_camera_mount_and_look_at():
     np.testing.assert_allclose(
         cam.rotation.apply([0, 1, 0]), [0, 0, -1], atol=1e-12
     )  # image down = world down
+
+
+def test_atomic_writes_get_the_permissions_of_a_plain_open(tmp_path: Path) -> None:
+    from recon.frames import UMASK, atomic_write_text
+
+    atomic_write_text(tmp_path / "a.json", "{}")
+    (tmp_path / "b.json").write_text("{}")
+    mode = (tmp_path / "a.json").stat().st_mode & 0o777
+    assert mode == (tmp_path / "b.json").stat().st_mode & 0o777 == 0o666 & ~UMASK
