@@ -5,22 +5,30 @@ Prints, from seeded runs of the tower and blade missions in calm and gusty wind:
 - estimation RMSE (EKF vs truth), 3-D and vertical, with line of sight only and with NLOS ranges;
 - MPC solve time (median, p99);
 - real-time factor of the closed loop without camera, beside a naive loop measured in the same run
-  (MPC sampling its horizon point by point, EKF discretised with the exact Van Loan matrix exponential).
+  (MPC sampling its horizon point by point, EKF discretised with the exact Van Loan matrix exponential);
+- the whole tower mission (calm, 2 agents) with the EKF's delayed ranges carried through the stored Φ's
+  (`delayed_update = "carry"`, the default) beside the exact re-propagation it replaced, interleaved
+  repeats in one process: real-time factor (best of the repeats) and the accuracy figures of both.
 
-Usage: .venv/bin/python bench/bench_flight.py [--quick] [--seed N]
+Usage: .venv/bin/python bench/bench_flight.py [--quick] [--seed N] [--delayed-only] [--repeats N]
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import time
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # the loop runs on one core: CPU time then measures it alone
 
-from flightsim.metrics import mission_metrics
-from flightsim.mission import MissionConfig, load_mission
-from flightsim.simulate import simulate
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from flightsim.metrics import mission_metrics  # noqa: E402
+from flightsim.mission import MissionConfig, load_mission  # noqa: E402
+from flightsim.simulate import simulate  # noqa: E402
 
 PAPER = {"tower": 0.5464, "blade": 1.368}
 TARGET_TRACK = {
@@ -64,7 +72,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="tower only")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--delayed-only", action="store_true", help="only the delayed-update comparison")
+    ap.add_argument("--repeats", type=int, default=2, help="repeats of the delayed-update comparison")
     args = ap.parse_args()
+    if args.delayed_only:
+        delayed_update_table(args.seed, args.repeats)
+        return
     missions = ("tower",) if args.quick else ("tower", "blade")
     rows = []
     for name in missions:
@@ -118,10 +131,59 @@ def main() -> None:
         f"\nReal-time factor, first {seg:.0f} s of the tower mission ({n_agents} agents, no camera, "
         "one process)"
     )
-    print(f"{'loop':28} {'sim s':>6} {'wall s':>7} {'RTF':>6}")
+    print(f"{'loop':28} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'CPU RTF':>8}")
     for label, r in (("ours", ours), ("naive (pointwise MPC ref, Van Loan EKF)", naive)):
-        print(f"{label:28} {r.sim_time_s:6.1f} {r.wall_time_s:7.2f} {r.real_time_factor:6.1f}")
+        print(
+            f"{label:28} {r.sim_time_s:6.1f} {r.wall_time_s:7.2f} {r.real_time_factor:6.1f} "
+            f"{r.cpu_real_time_factor:8.1f}"
+        )
     print(f"speed-up {naive.wall_time_s / ours.wall_time_s:.1f}×")
+    delayed_update_table(args.seed, args.repeats)
+
+
+def delayed_update_table(seed: int, repeats: int) -> None:
+    """Whole tower mission, calm: carried corrections vs re-propagation, interleaved in one process. On a
+    shared machine wall time swings with the load, so CPU time of this process is reported beside it."""
+    base = load_mission("configs/tower.toml", {"seed": seed, "wind": {"preset": "calm"}})
+    modes = ("carry", "repropagate")
+    best: dict[str, dict] = {}
+    for i in range(max(repeats, 1)):
+        for mode in modes if i % 2 == 0 else modes[::-1]:
+            r = simulate(_with(base, estimator={"delayed_update": mode}))
+            m = mission_metrics(r)
+            m["cpu_rtf"] = r.cpu_real_time_factor
+            m["reprop"] = sum(a.ekf.stats.repropagated_steps for a in r.agents)
+            m["carried"] = sum(a.ekf.stats.carried_steps for a in r.agents)
+            m["props"] = sum(a.ekf.stats.propagations for a in r.agents)
+            if mode not in best:
+                best[mode] = m
+            else:
+                best[mode]["real_time_factor"] = max(best[mode]["real_time_factor"], m["real_time_factor"])
+                best[mode]["cpu_rtf"] = max(best[mode]["cpu_rtf"], m["cpu_rtf"])
+    print(
+        f"\nDelayed UWB ranges (30–35 ms): whole tower mission, calm, seed {seed}, 2 agents, no camera; "
+        f"best of {max(repeats, 1)} interleaved repeats (RTF: wall; CPU RTF: CPU time; the loop only)"
+    )
+    hdr = (
+        f"{'delayed_update':14} {'sim s':>6} {'RTF':>6} {'CPU RTF':>8} {'track RMSE m':>13} {'est3D m':>8} "
+        f"{'estZ m':>7} {'NEES diag':>9} {'reprop/step':>11} {'carried/step':>12}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+    for mode in modes:
+        m = best[mode]
+        print(
+            f"{mode:14} {m['sim_time_s']:6.1f} {m['real_time_factor']:6.2f} {m['cpu_rtf']:8.2f} "
+            f"{m['tracking_rmse_m']:13.4f} {m['estimation_rmse_3d_m']:8.4f} "
+            f"{max(a['estimation_rmse_vertical_m'] for a in m['agents']):7.4f} "
+            f"{max(a['position_nees_mean_diag'] for a in m['agents']):9.2f} "
+            f"{m['reprop'] / m['props']:11.2f} {m['carried'] / m['props']:12.2f}"
+        )
+    c, r = best["carry"], best["repropagate"]
+    print(
+        f"ratio carry / repropagate: RTF {c['real_time_factor'] / r['real_time_factor']:.3f}, "
+        f"CPU RTF {c['cpu_rtf'] / r['cpu_rtf']:.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""`flightsim` command line: fly a mission, plan it, score its coverage. Thin shell over the library."""
+"""`flightsim` command line: fly a mission, fly a revisit of review's waypoints, plan a mission. Thin shell
+over the library."""
 
 from __future__ import annotations
 
@@ -54,6 +55,100 @@ def fly(
         _fly(cfg, out, plots)
 
 
+@app.command()
+@user_errors
+def revisit(
+    config: Annotated[Path, typer.Argument(help="mission TOML of the site, e.g. configs/tower.toml")],
+    waypoints: Annotated[Path, typer.Argument(help="revisit waypoints exported by review (JSON)")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="output directory")],
+    wind: Annotated[
+        str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="random seed override")] = None,
+    plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
+) -> None:
+    """Fly one agent from take-off through the revisit waypoints (hovering hold_s at each, camera on the
+    defect) and land; write OUT/mission.mcap (same log contract as `fly`), metrics.json with a report per
+    waypoint, and plots."""
+    from flightsim.mission import load_mission
+
+    cfg = load_mission(config, _overrides(wind, seed))
+    with _naming(waypoints):
+        _revisit(cfg, waypoints, out, plots)
+
+
+def _revisit(cfg: Any, waypoints: Path, out: Path, plots: bool) -> None:
+    from flightsim.flight_log import fly_revisit_and_log
+    from flightsim.metrics import mission_metrics
+    from flightsim.revisit import load_revisit
+
+    load_revisit(waypoints, cfg.revisit)  # a malformed file fails before the output directory is made
+    _prepare_out(out, cfg)
+    with _progress_bar(f"{cfg.name} revisit") as progress:
+        flight = fly_revisit_and_log(cfg, waypoints, out / "mission.mcap", progress=progress)
+    result = flight.result
+    metrics = mission_metrics(result)
+    metrics["log"] = {
+        "files": [str(p) for p in flight.paths],
+        "bytes": sum(p.stat().st_size for p in flight.paths),
+        "frames": flight.frames_logged,
+        "defects": len(flight.defects),
+    }
+    metrics["revisit"] = {"waypoints_file": str(waypoints), "waypoints": flight.waypoints}
+    metrics["defect_views"] = flight.defect_views
+    _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+    if plots:
+        from flightsim.plots import plot_errors, plot_paths
+
+        plot_paths(result, out / "paths.png")
+        plot_errors(result, out / "errors.png")
+    _print_summary(metrics)
+    from rich.table import Table
+
+    table = Table(title=f"revisit of {waypoints.name}")
+    for col in ("waypoint", "defect", "hold s", "max pos err m", "max yaw err °", "frames", "see defect"):
+        table.add_column(col)
+    for w in flight.waypoints:
+        pe, ye = w["position_error_max_m"], w["yaw_error_max_deg"]
+        table.add_row(
+            str(w["waypoint"]),
+            str(w["defect_id"]),
+            f"{w['hold_s']:g}",
+            "not reached" if pe is None else f"{pe:.3f}",
+            "-" if ye is None else f"{ye:.1f}",
+            str(w["frames"]),
+            str(w["frames_seeing_look_at"]),
+        )
+    console.print(table)
+    written = ["mission.mcap", "metrics.json"] + (["paths.png", "errors.png"] if plots else [])
+    console.print(f"wrote {out}/: " + ", ".join(written))
+
+
+def _prepare_out(out: Path, cfg: Any) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    _write_text_atomic(out / "config.resolved.json", dump_json(cfg))
+
+
+@contextmanager
+def _progress_bar(description: str) -> Iterator[Any]:
+    with Progress(
+        TextColumn("[bold]flying[/] {task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
+        task = bar.add_task(description, total=1.0, t="")
+
+        def progress(t: float, total: float) -> None:
+            bar.update(task, completed=min(t / max(total, 1e-9), 1.0), t=f"t={t:6.1f} s")
+
+        yield progress
+
+
 @contextmanager
 def _naming(config: Path) -> Iterator[None]:
     """Planning and mission-check errors name the mission file they come from."""
@@ -71,23 +166,8 @@ def _fly(cfg: Any, out: Path, plots: bool) -> None:
     from flightsim.metrics import mission_metrics
     from flightsim.simulate import simulate
 
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    _write_text_atomic(out / "config.resolved.json", dump_json(cfg))
-    with Progress(
-        TextColumn("[bold]flying[/] {task.description}"),
-        BarColumn(),
-        TextColumn("{task.fields[t]}"),
-        TimeElapsedColumn(),
-        console=console,
-        transient=True,
-    ) as bar:
-        task = bar.add_task(cfg.name, total=1.0, t="")
-
-        def progress(t: float, total: float) -> None:
-            bar.update(task, completed=min(t / max(total, 1e-9), 1.0), t=f"t={t:6.1f} s")
-
+    _prepare_out(out, cfg)
+    with _progress_bar(cfg.name) as progress:
         if cfg.log.enabled:
             flight = fly_and_log(cfg, out / "mission.mcap", progress=progress)
             result = flight.result

@@ -26,12 +26,31 @@ confidently wrong it rejects the good ranges that would correct it. So when more
 explains — the position and velocity variances are widened by the median rejected innovation squared (m²,
 and m²/s² for velocity), so the ranges pass again and pull the filter back.
 
-Delayed measurements: the filter keeps a ring buffer (`buffer_s`) of nominal states, covariances and IMU
-samples. A range measured at t < now is fused into the buffered state at or just before t (its prediction
-extrapolated by v·Δt to the exact measurement time, Δt < one IMU period) and the later buffer entries are
-re-propagated from their stored IMU samples — the same result as having fused it on time. Re-propagation
-is lazy: several ranges arriving in one step cost one re-propagation, paid by the next `propagate` or
-`estimate`. Ranges older than the buffer are dropped (counted as stale).
+Delayed measurements: the filter keeps a ring buffer (`buffer_s`) of nominal states, covariances, IMU
+samples, the transition matrix Φ of each step and the linear record (H, P⁻Hᵀ, S, ν) of every update fused
+into each entry. A range measured at t < now is gated and fused into the buffered state at or just before t
+(its prediction extrapolated by v·Δt to the exact measurement time, Δt < one IMU period) — the same gate
+decision and the same update the filter would have made on time. The later entries are then brought up to
+date in one of two ways (`delayed_update`):
+- "carry" (default): the correction is carried forward through the stored Φ's. Larsen et al.
+  ("Incorporation of time delayed measurements in a discrete-time Kalman filter", IEEE CDC 1998) carry it
+  through M = Π (I − K_i H_i) Φ_i; here the same product acts on a = cov(δx_j, z̃) (z̃ the delayed
+  innovation), and the innovation's variance S and mean ν are updated across the later updates as well
+  (fixed-lag smoothing of the measured state), which makes it exact for the linearised filter: a_j = Φ_j
+  a_{j−1}; each later update (H, P⁻Hᵀ, S_e, ν_e) already fused into entry j changes them by c = H a:
+  a −= P⁻Hᵀ c/S_e, S −= c²/S_e, ν −= c ν_e/S_e; then entry j gets δx = a ν/S and P −= a aᵀ/S. Each passed
+  record is rewritten as if the delayed update had come first, so a later delayed range can pass it in
+  turn. A linear Kalman filter's posterior does not depend on the order of its updates, so this is the
+  on-time result up to Φ staying linearised at the state it was first computed at, the attitude-reset
+  Jacobian left out of a, and the later updates not being gated again (all second order in the correction;
+  tests/test_eskf.py bounds the difference). It costs one 15×15 matrix-vector product, a rank-1 update and an
+  injection per later entry instead of a whole propagation step. A zero-velocity update in between, or
+  entries already pending re-propagation, fall back to:
+- "repropagate": the later buffer entries are re-propagated from their stored IMU samples and their
+  updates replayed (and gated again) — the exact on-time result of the nonlinear filter. Re-propagation is
+  lazy: several ranges arriving in one step cost one re-propagation, paid by the next `propagate` or
+  `estimate`.
+Ranges older than the buffer are dropped (counted as stale).
 
 Initialisation (automatic, from the first data). Once `init_min_imu_samples` IMU samples and ranges from
 `init_min_anchors` distinct anchors within `init_window_s` are in, a fix comes from robust least-squares
@@ -119,6 +138,9 @@ class EskfConfig:
     # Delays.
     handle_delay: bool = spec(True, doc="False: fuse every range as if measured now (for comparison)")
     buffer_s: float = spec(0.5, lo=0.02, hi=10.0, doc="how far back a delayed range can be fused")
+    delayed_update: Literal["carry", "repropagate"] = spec(
+        "carry", doc="carry: correction carried through the stored Φ's; repropagate: exact, slower"
+    )
     # Initialisation.
     init_min_imu_samples: int = spec(50, lo=1, hi=10000)
     init_window_s: float = spec(1.0, lo=0.05, hi=30.0, doc="ranges used for multilateration")
@@ -186,6 +208,7 @@ class EskfStats:
     zero_velocity_updates: int = 0
     landings: int = 0
     repropagated_steps: int = 0
+    carried_steps: int = 0  # buffer entries brought up to date by a carried correction
     nis: list[tuple[float, int, float, bool]] = field(default_factory=list)
 
 
@@ -193,6 +216,11 @@ class EskfStats:
 def exp_so3(x: float, y: float, z: float) -> F64:
     """Rodrigues' formula for Exp([x, y, z]). Hand-written: scipy's Rotation.from_rotvec(...).as_matrix()
     took ~26 µs a call here against ~4 µs for this; the test suite checks it against scipy."""
+    return np.array(_exp_so3_entries(x, y, z)).reshape(3, 3)
+
+
+def _exp_so3_entries(x: float, y: float, z: float) -> tuple[float, ...]:
+    """Exp([x, y, z]) as nine Python floats, row-major (the propagation works on floats: see `_step`)."""
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
         a = 1.0 - th2 / 6.0
@@ -201,13 +229,11 @@ def exp_so3(x: float, y: float, z: float) -> F64:
         th = math.sqrt(th2)
         a = math.sin(th) / th
         b = (1.0 - math.cos(th)) / th2
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
-            [a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z],
-            [-a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y)],
-        ]
-    )
+    return (
+        1.0 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z,
+        a * z + b * x * y, 1.0 - b * (x * x + z * z), -a * x + b * y * z,
+        -a * y + b * x * z, a * x + b * y * z, 1.0 - b * (x * x + y * y),
+    )  # fmt: skip
 
 
 def _skew(x: float, y: float, z: float) -> F64:
@@ -225,17 +251,14 @@ def discretise_series(f: F64, q: F64, dt: float) -> tuple[F64, F64]:
     phi = a2 * 0.5
     phi += a
     phi += eye
+    # Q_d = Q_c dt + C + Cᵀ with C = F Q_c dt²/2 + F² Q_c dt³/6 + F Q_c Fᵀ dt³/6: the series above, written
+    # with as few numpy calls as possible (their overhead, not the flops, is the cost at 15×15).
     fq = f * q  # F · diag(q)
-    qd = np.dot(fq, f.T)
-    qd *= dt**3 / 3.0
-    sym = fq + fq.T
-    sym *= 0.5 * dt * dt
-    qd += sym
-    f2q = a2 * q  # F² diag(q) dt²
-    sym = f2q + f2q.T
-    sym *= dt / 6.0
-    qd += sym
-    qd += eye * (q * dt)
+    c = fq * (0.5 * dt * dt)
+    c += (a2 * q) * (dt / 6.0)
+    c += np.dot(fq, a.T) * (dt * dt / 6.0)
+    qd = c + c.T
+    qd.flat[:: n + 1] += q * dt
     return phi, qd
 
 
@@ -274,6 +297,7 @@ class Eskf:
         self._nx = _NX_CORE + (self._n_anchor if self._aug else 0)
         self._yaw0 = cfg.initial_yaw_rad if initial_yaw_rad is None else float(initial_yaw_rad)
         self._g = np.array([0.0, 0.0, -cfg.gravity_mps2])
+        self._gz = -cfg.gravity_mps2
         self.stats = EskfStats()
         # |innovation| of each recent range, −1 for an accepted one.
         self._recent: deque[float] = deque(maxlen=max(cfg.recovery_window, 1))
@@ -300,11 +324,17 @@ class Eskf:
         self._t = np.zeros(size)
         self._x = np.zeros((size, self._nx))
         self._p = np.zeros((size, n, n))
+        self._phi = np.zeros((size, n, n))  # Φ of the step that produced each entry
+        self._g_reset = np.eye(n)  # attitude-reset Jacobian, its off-diagonal attitude block set per use
         self._gyro = np.zeros((size, 3))
         self._acc = np.zeros((size, 3))
+        self._imu_py: list[tuple[float, ...]] = [(0.0,) * 6] * size  # the same samples as Python floats
         # What was fused into each entry after its propagation, replayed when the entry is re-propagated:
         # (_EV_RANGE, meas, dt_extra) | (_EV_ZUPT,) | (_EV_INFLATE, variance).
         self._events: list[list[tuple]] = [[] for _ in range(size)]
+        # The linear record of each update fused into an entry, in order: [H, P⁻Hᵀ, S, ν] (scalar updates),
+        # or None for an update the carried correction cannot pass (a zero-velocity update).
+        self._lin: list[list[list | None]] = [[] for _ in range(size)]
         self._head = -1  # k of the newest entry
         self._oldest = 0
         self._dirty = None  # smallest k whose entry must be re-propagated, or None
@@ -346,8 +376,10 @@ class Eskf:
         dst = src + 1
         d = dst % self._size
         self._events[d].clear()
+        self._lin[d].clear()
         self._gyro[d] = imu.gyro_radps
         self._acc[d] = imu.accel_mps2
+        self._imu_py[d] = (*self._gyro[d].tolist(), *self._acc[d].tolist())
         self._t[d] = imu.t
         self._step(src, dst)
         self._head = dst
@@ -381,7 +413,10 @@ class Eskf:
             dt_extra = 0.0
         event = (_EV_RANGE, meas, dt_extra)
         self._events[k % self._size].append(event)
-        return self._fuse_range(k, event, replay=False)
+        if not self._fuse_range(k, event, replay=False):
+            return False
+        self._bring_forward(k)
+        return True
 
     def update_height(self, meas: HeightMeasurement) -> bool:
         """Fuse a barometric height above the take-off pad (the pad is the initialisation height).
@@ -395,7 +430,10 @@ class Eskf:
         self._ensure(k)
         event = (_EV_HEIGHT, meas)
         self._events[k % self._size].append(event)
-        return self._fuse_height(k, event, replay=False)
+        if not self._fuse_height(k, event, replay=False):
+            return False
+        self._bring_forward(k)
+        return True
 
     def _fuse_height(self, k: int, event: tuple, replay: bool) -> bool:
         meas = event[1]
@@ -406,9 +444,11 @@ class Eskf:
         nu = meas.height_m - (float(self._x[s, 2]) - self._z_start)
         if not replay and nu * nu / s_inn > self.cfg.gate_chi2:
             return False
+        h_row = np.zeros(self._ne)
+        h_row[2] = 1.0
+        self._lin[s].append([h_row, pht, s_inn, nu])
         p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
         self._inject(s, pht * (nu / s_inn))
-        self._mark_dirty(k)
         return True
 
     def estimate(self) -> NavEstimate:
@@ -416,14 +456,14 @@ class Eskf:
             raise NotInitialisedError("the estimator has not initialised yet (needs IMU samples and ranges)")
         self._ensure(self._head)
         s = self._head % self._size
-        x = self._x[s]
+        x = self._x[s, :_NX_CORE].copy()  # one copy; the fields are views of it (called every step)
         return NavEstimate(
             t=float(self._t[s]),
-            position_m=x[_XP].copy(),
-            velocity_mps=x[_XV].copy(),
-            world_from_body=x[_XR].reshape(3, 3).copy(),
-            gyro_bias_radps=x[_XBG].copy(),
-            accel_bias_mps2=x[_XBA].copy(),
+            position_m=x[_XP],
+            velocity_mps=x[_XV],
+            world_from_body=x[_XR].reshape(3, 3),
+            gyro_bias_radps=x[_XBG],
+            accel_bias_mps2=x[_XBA],
             covariance=self._p[s, :N_CORE, :N_CORE].copy(),
         )
 
@@ -443,41 +483,77 @@ class Eskf:
 
     # ------------------------------------------------------------------------------------ propagation
     def _step(self, src: int, dst: int) -> None:
-        """Entry dst from entry src and the IMU samples stored in both."""
+        """Entry dst from entry src and the IMU samples stored in both.
+
+        The nominal state and F's state-dependent blocks are computed on Python floats: for 3-vectors and
+        3×3 matrices a numpy call costs more than the arithmetic, and this runs at the IMU rate (and again
+        for re-propagated entries). Φ, Q_d and the covariance stay numpy (15×15)."""
         size = self._size
         s, d = src % size, dst % size
         dt = float(self._t[d] - self._t[s])
         x = self._x[s]
-        r = x[_XR].reshape(3, 3)
-        bg = x[_XBG]
-        ba = x[_XBA]
-        w = 0.5 * (self._gyro[s] + self._gyro[d]) - bg
-        a0 = self._acc[s] - ba
-        a1 = self._acc[d] - ba
-        wx, wy, wz = w.tolist()
-        r1 = r @ exp_so3(wx * dt, wy * dt, wz * dt)
-        aw0 = r @ a0 + self._g
-        aw1 = r1 @ a1 + self._g
         xn = self._x[d]
-        xn[:] = x
-        v = x[_XV]
-        xn[_XV] = v + (0.5 * dt) * (aw0 + aw1)
-        # Position for a linearly varying acceleration over the interval.
-        xn[_XP] = x[_XP] + dt * v + (dt * dt / 6.0) * (2.0 * aw0 + aw1)
-        xn[_XR] = r1.ravel()
+        (px, py, pz, vx, vy, vz, r00, r01, r02, r10, r11, r12, r20, r21, r22,
+         bgx, bgy, bgz, bax, bay, baz) = x[:_NX_CORE].tolist()  # fmt: skip
+        g0x, g0y, g0z, f0x, f0y, f0z = self._imu_py[s]
+        g1x, g1y, g1z, f1x, f1y, f1z = self._imu_py[d]
+        wx = 0.5 * (g0x + g1x) - bgx
+        wy = 0.5 * (g0y + g1y) - bgy
+        wz = 0.5 * (g0z + g1z) - bgz
+        a0x, a0y, a0z = f0x - bax, f0y - bay, f0z - baz
+        a1x, a1y, a1z = f1x - bax, f1y - bay, f1z - baz
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _exp_so3_entries(wx * dt, wy * dt, wz * dt)
+        # R1 = R Exp(ω dt)
+        q00 = r00 * e00 + r01 * e10 + r02 * e20
+        q01 = r00 * e01 + r01 * e11 + r02 * e21
+        q02 = r00 * e02 + r01 * e12 + r02 * e22
+        q10 = r10 * e00 + r11 * e10 + r12 * e20
+        q11 = r10 * e01 + r11 * e11 + r12 * e21
+        q12 = r10 * e02 + r11 * e12 + r12 * e22
+        q20 = r20 * e00 + r21 * e10 + r22 * e20
+        q21 = r20 * e01 + r21 * e11 + r22 * e21
+        q22 = r20 * e02 + r21 * e12 + r22 * e22
+        # Specific force in the site frame plus gravity, at both ends of the interval.
+        gz = self._gz
+        w0x = r00 * a0x + r01 * a0y + r02 * a0z
+        w0y = r10 * a0x + r11 * a0y + r12 * a0z
+        w0z = r20 * a0x + r21 * a0y + r22 * a0z + gz
+        w1x = q00 * a1x + q01 * a1y + q02 * a1z
+        w1y = q10 * a1x + q11 * a1y + q12 * a1z
+        w1z = q20 * a1x + q21 * a1y + q22 * a1z + gz
+        h = 0.5 * dt
+        c = dt * dt / 6.0  # position for a linearly varying acceleration over the interval
+        if self._aug:
+            xn[_NX_CORE:] = x[_NX_CORE:]
+        xn[:_NX_CORE] = (
+            px + dt * vx + c * (2.0 * w0x + w1x),
+            py + dt * vy + c * (2.0 * w0y + w1y),
+            pz + dt * vz + c * (2.0 * w0z + w1z),
+            vx + h * (w0x + w1x),
+            vy + h * (w0y + w1y),
+            vz + h * (w0z + w1z),
+            q00, q01, q02, q10, q11, q12, q20, q21, q22,
+            bgx, bgy, bgz, bax, bay, baz,
+        )  # fmt: skip
 
-        am = 0.5 * (a0 + a1)
+        # F's attitude-dependent blocks: δv̇ = −R [ā]x δθ − R δb_a, δθ̇ = −[ω̄]x δθ − δb_g.
+        amx, amy, amz = 0.5 * (a0x + a1x), 0.5 * (a0y + a1y), 0.5 * (a0z + a1z)
         f = self._f
-        f[V_, TH_] = -(r @ _skew(*am.tolist()))
-        f[V_, BA_] = -r
-        f[TH_, TH_] = -_skew(wx, wy, wz)
+        f[V_, TH_] = (
+            (r02 * amy - r01 * amz, r00 * amz - r02 * amx, r01 * amx - r00 * amy),
+            (r12 * amy - r11 * amz, r10 * amz - r12 * amx, r11 * amx - r10 * amy),
+            (r22 * amy - r21 * amz, r20 * amz - r22 * amx, r21 * amx - r20 * amy),
+        )
+        f[V_, BA_] = ((-r00, -r01, -r02), (-r10, -r11, -r12), (-r20, -r21, -r22))
+        f[TH_, TH_] = ((0.0, wz, -wy), (-wz, 0.0, wx), (wy, -wx, 0.0))
         phi, qd = self._discretise(f, self._q, dt)
+        self._phi[d] = phi
         pn = phi @ self._p[s] @ phi.T
         pn += qd
         self._p[d] = pn
         if dst % 256 == 0:  # keep R orthonormal against round-off (one Newton step of the polar factor)
-            r1 = 1.5 * r1 - 0.5 * r1 @ r1.T @ r1
-            xn[_XR] = r1.ravel()
+            r1 = xn[_XR].reshape(3, 3)
+            xn[_XR] = (1.5 * r1 - 0.5 * r1 @ r1.T @ r1).ravel()
             self._p[d] = 0.5 * (pn + pn.T)
 
     def _ensure(self, k: int) -> None:
@@ -487,6 +563,7 @@ class Eskf:
         for j in range(self._dirty, k + 1):
             self._step(j - 1, j)
             self.stats.repropagated_steps += 1
+            self._lin[j % self._size].clear()
             for event in self._events[j % self._size]:
                 self._replay(j, event)
         self._dirty = k + 1 if k < self._head else None
@@ -557,12 +634,60 @@ class Eskf:
                 self._recent.append(-1.0)
         if not accepted:
             return False
-        gain = pht / s_inn
-        dx = gain * nu
+        h_row = np.zeros(self._ne)
+        h_row[P_] = u
+        if dt_extra != 0.0:
+            h_row[V_] = dt_extra * u
+        if self._aug:
+            h_row[N_CORE + j] = 1.0
+        self._lin[s].append([h_row, pht, s_inn, nu])
+        dx = pht * (nu / s_inn)
         # outer(pht, pht)/S rather than outer(K, pht): bit-exactly symmetric, so no symmetrising needed.
         p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
         self._inject(s, dx)
-        self._mark_dirty(k)
+        return True
+
+    # ------------------------------------------------------------------------------ delayed updates
+    def _bring_forward(self, k: int) -> None:
+        """After an update fused into buffer entry k, bring the later entries up to date: carry the
+        correction through the stored Φ's (see the module docstring), or else re-propagate them."""
+        if k >= self._head:
+            return
+        if self.cfg.delayed_update == "repropagate" or not self._carry(k):
+            self._mark_dirty(k)
+
+    def _carry(self, k: int) -> bool:
+        """Carry the update last fused into entry k forward to the head, as the linearised filter would
+        have had it on time. False (nothing changed) where it cannot: entries pending re-propagation, or a
+        zero-velocity update in between."""
+        size, head = self._size, self._head
+        if self._dirty is not None:
+            return False
+        lin = self._lin
+        for j in range(k + 1, head + 1):
+            if None in lin[j % size]:
+                return False
+        _, a, s_z, nu_z = lin[k % size][-1]
+        a = a.copy()  # cov(δx_j, z̃): z̃ is the delayed update's innovation
+        for j in range(k + 1, head + 1):
+            s = j % size
+            a = self._phi[s] @ a
+            for rec in lin[s]:
+                h_row, pht, s_ev, nu_ev = rec
+                c = float(h_row @ a)  # cov(H_ev δx_j, z̃)
+                if c == 0.0:
+                    continue
+                # The later update's record as if the delayed one had come first (so a later delayed
+                # update can pass it too), then the delayed innovation as seen after the later update.
+                rec[1] = pht - a * (c / s_z)
+                rec[2] = s_ev - c * c / s_z
+                rec[3] = nu_ev - c * nu_z / s_z
+                a = a - pht * (c / s_ev)
+                nu_z -= c * nu_ev / s_ev
+                s_z -= c * c / s_ev
+            self._p[s] -= np.outer(a, a) * (1.0 / s_z)
+            self._inject(s, a * (nu_z / s_z))
+        self.stats.carried_steps += head - k
         return True
 
     def _check_lockout(self, k: int, miss_m: float) -> None:
@@ -589,19 +714,32 @@ class Eskf:
         """Add the error-state correction to buffer slot s's nominal state and reset the error."""
         x = self._x[s]
         p_cov = self._p[s]
-        x[0:6] += dx[0:6]  # p, v and bg, ba are adjacent in both layouts
-        x[15:21] += dx[9:15]
+        # On Python floats, as in `_step`: R ← R Exp(δθ), the rest added.
+        (px, py, pz, vx, vy, vz, r00, r01, r02, r10, r11, r12, r20, r21, r22,
+         bgx, bgy, bgz, bax, bay, baz) = x[:_NX_CORE].tolist()  # fmt: skip
+        d0, d1, d2, d3, d4, d5, tx, ty, tz, d9, d10, d11, d12, d13, d14 = dx[:N_CORE].tolist()
+        e00, e01, e02, e10, e11, e12, e20, e21, e22 = _exp_so3_entries(tx, ty, tz)
+        x[:_NX_CORE] = (
+            px + d0, py + d1, pz + d2, vx + d3, vy + d4, vz + d5,
+            r00 * e00 + r01 * e10 + r02 * e20, r00 * e01 + r01 * e11 + r02 * e21,
+            r00 * e02 + r01 * e12 + r02 * e22,
+            r10 * e00 + r11 * e10 + r12 * e20, r10 * e01 + r11 * e11 + r12 * e21,
+            r10 * e02 + r11 * e12 + r12 * e22,
+            r20 * e00 + r21 * e10 + r22 * e20, r20 * e01 + r21 * e11 + r22 * e21,
+            r20 * e02 + r21 * e12 + r22 * e22,
+            bgx + d9, bgy + d10, bgz + d11, bax + d12, bay + d13, baz + d14,
+        )  # fmt: skip
         if self._aug:
             x[_NX_CORE:] += dx[N_CORE:]
-        tx, ty, tz = dx[TH_].tolist()
-        x[_XR] = (x[_XR].reshape(3, 3) @ exp_so3(tx, ty, tz)).ravel()
         if tx * tx + ty * ty + tz * tz > 1e-8:
             # Reset Jacobian G = I − [δθ/2]x of the attitude error; below 1e-4 rad it changes P by < 1e-4
-            # relative, which is not worth two matrix products per range.
-            g = np.eye(3) - 0.5 * _skew(tx, ty, tz)
-            p_cov[TH_, :] = g @ p_cov[TH_, :]
-            p_cov[:, TH_] = p_cov[:, TH_] @ g.T
-            self._p[s] = 0.5 * (p_cov + p_cov.T)
+            # relative, which is not worth two matrix products per range. G P Gᵀ as two dense products
+            # (the error state is small): fewer numpy calls than block-wise, which is what costs here.
+            g = self._g_reset
+            g[6, 7], g[6, 8] = 0.5 * tz, -0.5 * ty
+            g[7, 6], g[7, 8] = -0.5 * tz, 0.5 * tx
+            g[8, 6], g[8, 7] = 0.5 * ty, -0.5 * tx
+            self._p[s] = g @ p_cov @ g.T
 
     # ---------------------------------------------------------------------------------- on the ground
     def _rest_detector(self, imu: ImuSample) -> None:
@@ -652,6 +790,7 @@ class Eskf:
         p_cov -= gain @ p_cov[V_, :]
         self._p[s] = 0.5 * (p_cov + p_cov.T)
         self._inject(s, gain @ nu)
+        self._lin[s].append(None)
         if not replay:
             self.stats.zero_velocity_updates += 1
         self._mark_dirty(k)
@@ -831,3 +970,4 @@ class Eskf:
         self._p[0] = p0
         self._gyro[0] = last.gyro_radps
         self._acc[0] = last.accel_mps2
+        self._imu_py[0] = (*self._gyro[0].tolist(), *self._acc[0].tolist())

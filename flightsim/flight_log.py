@@ -1,7 +1,8 @@
-"""Fly a mission and write its MCAP flight log: the simulation loop with the camera and the log writer
-plugged in. What a real aircraft would record (images, calibration, estimator pose with covariance, IMU,
-UWB ranges, extrinsic, planned path, site) goes on the contract's topics; ground truth (true poses, defects)
-on /truth/... topics, so recon can score itself and a real log simply lacks them."""
+"""Fly a mission (or a revisit of review's waypoints) and write its MCAP flight log: the simulation loop
+with the camera and the log writer plugged in. What a real aircraft would record (images, calibration,
+estimator pose with covariance, IMU, UWB ranges, extrinsic, planned path, site) goes on the contract's
+topics; ground truth (true poses, defects) on /truth/... topics, so recon can score itself and a real log
+simply lacks them."""
 
 from __future__ import annotations
 
@@ -19,9 +20,10 @@ from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.logwriter import McapLogWriter
 from flightsim.mission import MissionConfig
 from flightsim.mission_coverage import defect_views, mission_coverage
-from flightsim.planner import plan_mission
+from flightsim.planner import MissionPlan, plan_mission
+from flightsim.revisit import RevisitPlan, load_revisit, plan_revisit
 from flightsim.scene import Scene, build_scene
-from flightsim.simulate import SimulationResult, simulate
+from flightsim.simulate import AgentRun, FrameGate, SimulationResult, simulate
 from flightsim.structure import Structure, build_turbine
 
 SIMULATOR = "flightsim 0.1"
@@ -35,6 +37,17 @@ class FlightLog:
     frames_logged: dict[str, int]
     coverage: dict
     defect_views: dict[str, int]
+
+
+@dataclass
+class RevisitFlight:
+    result: SimulationResult
+    paths: list[Path]
+    defects: list[Defect]
+    frames_logged: dict[str, int]
+    defect_views: dict[str, int]
+    revisit: RevisitPlan
+    waypoints: list[dict]  # per waypoint: errors during its hold, frames that see its look-at point
 
 
 def site_info(cfg: MissionConfig) -> SiteInfo:
@@ -52,9 +65,11 @@ def site_info(cfg: MissionConfig) -> SiteInfo:
     )
 
 
-def build_world(cfg: MissionConfig) -> tuple[Structure, list[Defect], Scene]:
+def build_world(
+    cfg: MissionConfig, structure: Structure | None = None
+) -> tuple[Structure, list[Defect], Scene]:
     """The turbine, its injected defects and the rendered scene, each from its own seeded stream."""
-    structure = build_turbine(cfg.structure)
+    structure = structure or build_turbine(cfg.structure)
     defect_rng, scene_rng = np.random.default_rng([cfg.seed, 101]).spawn(2)
     defects = inject_defects(structure, cfg.defects, defect_rng)
     scene = build_scene(structure, cfg.scene, scene_rng, defects)
@@ -64,8 +79,121 @@ def build_world(cfg: MissionConfig) -> tuple[Structure, list[Defect], Scene]:
 def fly_and_log(
     cfg: MissionConfig, log_path: Path, *, progress: Callable[[float, float], None] | None = None
 ) -> FlightLog:
+    """Plan the C-CPP mission, fly it and log it; score planned vs flown coverage."""
     structure, defects, scene = build_world(cfg)
     plan = plan_mission(structure, cfg.planner)
+    result, writer, frames, shots = _fly_logged(cfg, structure, defects, scene, plan, log_path, progress)
+    camera = Camera(cfg.camera)
+    poses = np.array([m for _, _, m in shots]).reshape(-1, 4, 4)
+    coverage = mission_coverage(
+        structure, plan, camera, poses, cfg.log.camera_rate_hz, cfg.coverage, cfg.seed
+    )
+    views = defect_views(structure, camera, poses, defects, cfg.coverage)
+    return FlightLog(
+        result=result,
+        paths=list(writer.paths),
+        defects=defects,
+        frames_logged=frames,
+        coverage=coverage,
+        defect_views=views,
+    )
+
+
+def fly_revisit_and_log(
+    cfg: MissionConfig,
+    waypoints_path: Path,
+    log_path: Path,
+    *,
+    progress: Callable[[float, float], None] | None = None,
+) -> RevisitFlight:
+    """Fly the revisit waypoints in `waypoints_path` (review's export) with one agent and log it; frames
+    during the holds (or all flight: `revisit.frames`). Raises RevisitError before flying when the file or
+    a waypoint is unusable."""
+    waypoints = load_revisit(waypoints_path, cfg.revisit)
+    structure = build_turbine(cfg.structure)
+    revisit = plan_revisit(cfg, structure, waypoints, waypoints_path)  # checks before the slow scene
+    structure, defects, scene = build_world(cfg, structure)
+    gate = None if cfg.revisit.frames == "all" else (lambda _agent, t_ref: revisit.in_hold(t_ref))
+    result, writer, frames, shots = _fly_logged(
+        cfg, structure, defects, scene, revisit.plan, log_path, progress, frame_gate=gate
+    )
+    camera = Camera(cfg.camera)
+    poses = np.array([m for _, _, m in shots]).reshape(-1, 4, 4)
+    views = defect_views(structure, camera, poses, defects, cfg.coverage)
+    report = revisit_report(revisit, result.agents[0], camera, structure, shots)
+    return RevisitFlight(
+        result=result,
+        paths=list(writer.paths),
+        defects=defects,
+        frames_logged=frames,
+        defect_views=views,
+        revisit=revisit,
+        waypoints=report,
+    )
+
+
+def revisit_report(
+    revisit: RevisitPlan,
+    agent: AgentRun,
+    camera: Camera,
+    structure: Structure,
+    shots: list[tuple[str, float, np.ndarray]],
+) -> list[dict]:
+    """Per waypoint, from ground truth: how far the vehicle was from it and from its yaw during the hold,
+    and how many frames of the hold see the look-at point (in the image, in range, not occluded)."""
+    tr = agent.track.arrays()
+    t0 = agent.t_start if agent.t_start is not None else float("nan")
+    out = []
+    for h in revisit.holds:
+        w = h.waypoint
+        sel = (tr["t"] - t0 >= h.t_start_s) & (tr["t"] - t0 <= h.t_end_s)
+        err = np.linalg.norm(tr["truth"][sel] - np.asarray(w.position_m), axis=1)
+        yaw_err = np.abs(np.angle(np.exp(1j * (tr["yaw_truth"][sel] - w.yaw_rad))))
+        in_hold = [m for _, t, m in shots if h.t_start_s <= t - t0 <= h.t_end_s]
+        seeing = sum(_sees(camera, structure, RigidTransform.from_matrix(m), w.look_at_m) for m in in_hold)
+        out.append(
+            {
+                "waypoint": w.index,
+                "defect_id": w.defect_id,
+                "hold_s": w.hold_s,
+                "reached": bool(sel.any()),
+                "position_error_max_m": float(err.max()) if err.size else None,
+                "position_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
+                "yaw_error_max_deg": float(np.degrees(yaw_err.max())) if yaw_err.size else None,
+                "frames": len(in_hold),
+                "frames_seeing_look_at": int(seeing),
+            }
+        )
+    return out
+
+
+def _sees(camera: Camera, structure: Structure, world_from_cam: RigidTransform, point_m: tuple) -> bool:
+    import open3d as o3d
+
+    p = np.asarray(point_m, dtype=float)
+    _, _, valid = camera.project(p[None], world_from_cam)
+    if not valid[0]:
+        return False
+    origin = world_from_cam.translation
+    d = p - origin
+    dist = float(np.linalg.norm(d))
+    ray = np.concatenate([origin, d / dist]).astype(np.float32)[None]
+    t_hit = float(structure.raycasting_scene.cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0])
+    return t_hit >= dist - 0.05  # the look-at point lies on the surface: the first hit is the point itself
+
+
+def _fly_logged(
+    cfg: MissionConfig,
+    structure: Structure,
+    defects: list[Defect],
+    scene: Scene,
+    plan: MissionPlan,
+    log_path: Path,
+    progress: Callable[[float, float], None] | None,
+    frame_gate: FrameGate | None = None,
+) -> tuple[SimulationResult, McapLogWriter, dict[str, int], list[tuple[str, float, np.ndarray]]]:
+    """Fly `plan` with the camera and the log writer plugged in. Returns the result, the (closed) writer,
+    the frame count per agent and (agent, t, true world_from_cam 4x4) of every frame."""
     camera = Camera(cfg.camera)
     agents = [a.name for a in plan.agents]
     writer = McapLogWriter(
@@ -78,13 +206,13 @@ def fly_and_log(
         rates=cfg.log.rates,
     )
     frames = dict.fromkeys(agents, 0)
-    flown_poses: list[np.ndarray] = []
+    shots: list[tuple[str, float, np.ndarray]] = []
     noise_rng = np.random.default_rng([cfg.seed, 202])
 
     def on_frame(agent: str, t: float, state: BodyState, est: NavEstimate) -> None:
         world_from_body = RigidTransform(Rotation.from_matrix(state.world_from_body), state.position_m.copy())
         world_from_cam = camera.world_from_cam(world_from_body)
-        flown_poses.append(world_from_cam.matrix())
+        shots.append((agent, t, world_from_cam.matrix()))
         render = camera.render(scene, world_from_cam, state.omega_body_radps, noise_rng)
         writer.image(agent, t, camera.encode_jpeg(render.image_rgb))
         frames[agent] += 1
@@ -105,17 +233,6 @@ def fly_and_log(
             progress=progress,
             structure=structure,
             plan=plan,
+            frame_gate=frame_gate,
         )
-    poses = np.array(flown_poses).reshape(-1, 4, 4)
-    coverage = mission_coverage(
-        structure, plan, camera, poses, cfg.log.camera_rate_hz, cfg.coverage, cfg.seed
-    )
-    views = defect_views(structure, camera, poses, defects, cfg.coverage)
-    return FlightLog(
-        result=result,
-        paths=list(writer.paths),
-        defects=defects,
-        frames_logged=frames,
-        coverage=coverage,
-        defect_views=views,
-    )
+    return result, writer, frames, shots

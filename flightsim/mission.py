@@ -23,6 +23,7 @@ from flightsim.imu import ImuConfig
 from flightsim.logwriter import LogRates
 from flightsim.mpc import MpcConfig
 from flightsim.planner import PlannerConfig
+from flightsim.revisit import RevisitConfig
 from flightsim.scene import SceneConfig
 from flightsim.structure import StructureConfig
 from flightsim.uwb import UwbConfig
@@ -85,6 +86,7 @@ class MissionConfig:
     defects: DefectConfig = spec(default_factory=DefectConfig)
     log: LogConfig = spec(default_factory=LogConfig)
     coverage: CoverageConfig = spec(default_factory=CoverageConfig)
+    revisit: RevisitConfig = spec(default_factory=RevisitConfig)
     georeference: GeoreferenceConfig | None = None
 
     def validate(self) -> None:

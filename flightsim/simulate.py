@@ -41,6 +41,8 @@ LAND_TIMEOUT_S = 20.0  # disarm anyway this long after the reference ended
 # A frame hook receives (agent, t, true state, estimate) at the camera rate; the camera/log layer plugs in.
 
 FrameHook = Callable[[str, float, BodyState, NavEstimate], None]
+# A frame gate says, from (agent, reference time), whether a frame is wanted now (e.g. only during holds).
+FrameGate = Callable[[str, float], bool]
 
 
 @dataclass
@@ -97,11 +99,18 @@ class SimulationResult:
     plan: MissionPlan
     agents: list[AgentRun]
     sim_time_s: float
-    wall_time_s: float
+    wall_time_s: float  # the loop only (not planning and set-up)
+    cpu_time_s: float = float("nan")  # this process's CPU time over the loop: steadier on a shared machine
 
     @property
     def real_time_factor(self) -> float:
         return self.sim_time_s / max(self.wall_time_s, 1e-9)
+
+    @property
+    def cpu_real_time_factor(self) -> float:
+        """Simulated seconds per CPU second of the loop: the real-time factor the loop would have alone on
+        its core (wall time on a loaded machine also counts the other processes' turns)."""
+        return self.sim_time_s / max(self.cpu_time_s, 1e-9)
 
 
 def _initial_state(plan: AgentPlan) -> BodyState:
@@ -219,8 +228,10 @@ def simulate(
     structure: Structure | None = None,
     plan: MissionPlan | None = None,
     max_sim_s: float | None = None,
+    frame_gate: FrameGate | None = None,
 ) -> SimulationResult:
-    """Fly the whole mission in closed loop. `sink` receives every sensor sample, estimate and true state."""
+    """Fly the whole mission in closed loop. `sink` receives every sensor sample, estimate and true state;
+    `frame_hook` is called at `frame_rate_hz` while an agent flies (and `frame_gate`, if given, agrees)."""
     sink = sink or NullSink()
     structure = structure or build_turbine(cfg.structure)
     plan = plan or plan_mission(structure, cfg.planner)
@@ -235,6 +246,7 @@ def simulate(
     refs: dict[str, _ShiftedReference] = {}
 
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     k = 0
     t = 0.0
     while True:
@@ -276,8 +288,14 @@ def simulate(
                 if not a.finished:
                     sink.estimate(a.name, est)
                 if k % record_every == 0:
-                    _record(a, t, state, est, refs.get(a.name))
-                if frame_every and k % frame_every == 0 and a.t_start is not None and not a.finished:
+                    _record(a, t, state, est)
+                if (
+                    frame_every
+                    and k % frame_every == 0
+                    and a.t_start is not None
+                    and not a.finished
+                    and (frame_gate is None or frame_gate(a.name, t - a.t_start))
+                ):
                     frame_hook(a.name, t, state, est)
             sink.truth(a.name, state)
 
@@ -292,22 +310,35 @@ def simulate(
         if t > t_end_budget or (max_sim_s is not None and t >= max_sim_s):
             break
     wall = time.perf_counter() - wall0
-    return SimulationResult(cfg, structure, plan, agents, sim_time_s=t, wall_time_s=wall)
+    cpu = time.process_time() - cpu0
+    for a in agents:
+        _record_reference(a, refs.get(a.name))
+    return SimulationResult(cfg, structure, plan, agents, sim_time_s=t, wall_time_s=wall, cpu_time_s=cpu)
 
 
-def _record(a: AgentRun, t: float, state: BodyState, est: NavEstimate, ref: _ShiftedReference | None) -> None:
+def _record(a: AgentRun, t: float, state: BodyState, est: NavEstimate) -> None:
     tr = a.track
     tr.t.append(t)
     tr.truth.append(state.position_m.copy())
     tr.estimate.append(est.position_m.copy())
     tr.yaw_truth.append(yaw_of(state.world_from_body))
     tr.sigma_position.append(np.sqrt(np.diag(est.covariance)[:3]))
-    if ref is None:
-        tr.reference.append(state.position_m.copy() * np.nan)
-        tr.yaw_reference.append(float("nan"))
-        tr.phase.append("ground")
-        return
-    p = ref.sample(t)
-    tr.reference.append(np.asarray(p.position_m, dtype=float).copy())
-    tr.yaw_reference.append(float(p.yaw_rad))
-    tr.phase.append(str(a.plan.label_at(t - a.t_start)) if a.t_start is not None else "ground")
+
+
+def _record_reference(a: AgentRun, ref: _ShiftedReference | None) -> None:
+    """The reference and phase at the recorded times, vectorised once the flight is over (sampling them
+    point by point inside the loop cost a few per cent of it)."""
+    tr = a.track
+    ts = np.asarray(tr.t, dtype=float)
+    flying = np.zeros(len(ts), dtype=bool) if ref is None or a.t_start is None else ts >= a.t_start
+    pos = np.full((len(ts), 3), np.nan)
+    yaw = np.full(len(ts), np.nan)
+    phase = np.full(len(ts), "ground", dtype=object)
+    if flying.any():
+        many = ref.sample_many(ts[flying])
+        pos[flying] = many.position_m
+        yaw[flying] = many.yaw_rad
+        phase[flying] = a.plan.label_at(ts[flying] - a.t_start)
+    tr.reference = list(pos)
+    tr.yaw_reference = yaw.tolist()
+    tr.phase = [str(p) for p in phase]

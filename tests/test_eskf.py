@@ -257,7 +257,10 @@ def test_delayed_ranges_are_fused_at_their_measurement_time() -> None:
     naive = fly(5, uwb_cfg=late, eskf_cfg=EskfConfig(handle_delay=False))
     assert handled.rmse() <= 1.15 * prompt.rmse() + 0.005
     assert naive.rmse() > 2.0 * handled.rmse()
-    assert handled.est.stats.repropagated_steps > 0
+    assert handled.est.stats.carried_steps > 0
+    exact = fly(5, uwb_cfg=late, eskf_cfg=EskfConfig(delayed_update="repropagate"))
+    assert exact.est.stats.repropagated_steps > 0 and exact.est.stats.carried_steps == 0
+    assert abs(handled.rmse() - exact.rmse()) < 0.002
 
 
 def test_jittered_out_of_order_ranges() -> None:
@@ -267,19 +270,19 @@ def test_jittered_out_of_order_ranges() -> None:
     assert r.rmse() <= 0.10
 
 
-def test_late_out_of_order_ranges_give_the_on_time_result() -> None:
-    """The buffer's contract: a range fused late, into the past, with the later ranges replayed over the
-    re-propagated states, leaves the filter where fusing everything on time would have."""
+def _late_and_on_time(mode: str, max_delay_s: float) -> tuple[Eskf, Eskf]:
+    """The same IMU samples and ranges fused on time by one filter and, by another, each range delayed by
+    up to `max_delay_s` (so out of order), with `delayed_update = mode`; both compared at the same time."""
     states = truth(Helix(), 12.0)
     rng = np.random.default_rng(17)
     imu, uwb_cfg = Imu(ImuConfig(), rng), UwbConfig(latency_s=0.0, latency_jitter_s=0.0)
     uwb = UwbRanging(uwb_cfg, rng)
     samples = [imu.measure(st) for st in states]
     ranges = [uwb.measure(st.t, st.position_m) for st in states]
-    delays = np.random.default_rng(18).uniform(0.0, 0.3, sum(len(r) for r in ranges))
+    delays = np.random.default_rng(18).uniform(0.0, max_delay_s, sum(len(r) for r in ranges))
     yaw0 = yaw_of(states[0].world_from_body)
     on_time = Eskf(EskfConfig(), uwb_cfg.anchors_m, initial_yaw_rad=yaw0)
-    late = Eskf(EskfConfig(), uwb_cfg.anchors_m, initial_yaw_rad=yaw0)
+    late = Eskf(EskfConfig(delayed_update=mode), uwb_cfg.anchors_m, initial_yaw_rad=yaw0)
     pending: list[tuple[float, RangeMeasurement]] = []
     n = 0
     for sample, due in zip(samples, ranges):
@@ -295,11 +298,36 @@ def test_late_out_of_order_ranges_give_the_on_time_result() -> None:
             late.update_range(pending.pop(0)[1])
     for _, m in pending:  # the stragglers, then compare at the same time
         late.update_range(m)
+    assert late.stats.accepted == on_time.stats.accepted  # the same gate decisions
+    return on_time, late
+
+
+def test_late_out_of_order_ranges_give_the_on_time_result() -> None:
+    """The buffer's contract: a range fused late, into the past, with the later ranges replayed over the
+    re-propagated states, leaves the filter where fusing everything on time would have."""
+    on_time, late = _late_and_on_time("repropagate", 0.3)
     a, b = on_time.estimate(), late.estimate()
     assert late.stats.repropagated_steps > 100
     np.testing.assert_allclose(b.position_m, a.position_m, atol=1e-9)
     np.testing.assert_allclose(b.velocity_mps, a.velocity_mps, atol=1e-9)
     np.testing.assert_allclose(b.covariance, a.covariance, atol=1e-12)
+
+
+@pytest.mark.parametrize("max_delay_s", [0.05, 0.3])
+def test_carried_corrections_give_the_on_time_result_to_first_order(max_delay_s: float) -> None:
+    """The default: the late correction carried through the stored Φ's, across the later updates, with no
+    re-propagation. It equals the on-time result up to the re-linearisation of Φ (second order in the
+    correction): sub-millimetre, and the σ's within 1 %. Carried without rewriting the later updates' records
+    (Φ's only), the 0.3 s case ends 6 mm and 5 % (σ) off: these tolerances tell the two apart."""
+    on_time, late = _late_and_on_time("carry", max_delay_s)
+    a, b = on_time.estimate(), late.estimate()
+    assert late.stats.carried_steps > 100 and late.stats.repropagated_steps == 0
+    np.testing.assert_allclose(b.position_m, a.position_m, atol=5e-4)
+    np.testing.assert_allclose(b.velocity_mps, a.velocity_mps, atol=5e-4)
+    sig_a, sig_b = np.sqrt(np.diag(a.covariance)), np.sqrt(np.diag(b.covariance))
+    np.testing.assert_allclose(sig_b, sig_a, rtol=0.01)
+    corr = b.covariance / np.outer(sig_b, sig_b) - a.covariance / np.outer(sig_a, sig_a)
+    assert np.abs(corr).max() < 0.01
 
 
 def test_ranges_older_than_the_buffer_are_dropped() -> None:
