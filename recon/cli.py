@@ -36,6 +36,7 @@ class Stage(StrEnum):
     keyframes = "keyframes"
     enhance = "enhance"
     sfm = "sfm"
+    dense = "dense"
     report = "report"
 
 
@@ -224,6 +225,79 @@ def info(
             s.truth_topic or "",
         )  # fmt: skip
     con.print(agents)
+
+
+@app.command("eval")
+@user_errors
+def eval_(
+    run_dir: Annotated[Path, typer.Argument(help="run directory of a simulated log (it has the truth)")],
+    config: Annotated[
+        Path | None, typer.Option("--config", help="evaluation TOML (recon.evaluate.EvalConfig fields)")
+    ] = None,
+) -> None:
+    """Score the dense cloud and mesh against the true surface: accuracy, completeness, F@2/5/10 cm,
+    overall and per height band (writes DIR/dense/eval.json)."""
+    from aerial_common.config import load_config
+    from aerial_common.errors import InputFileError
+    from recon.evaluate import EvalConfig, evaluate_run, format_eval
+    from recon.layout import RunLayout
+
+    cfg = load_config(config, EvalConfig) if config is not None else EvalConfig()
+    layout = RunLayout(run_dir)
+    layout.read_manifest()
+    if layout.read_stage_report("dense") is None:
+        missing = layout.stage_report("dense")
+        raise InputFileError(f"{missing}: missing; run `recon run` through the dense stage first")
+    result = evaluate_run(layout, cfg)
+    if result is None:
+        raise InputFileError(
+            f"{layout.truth_json}: missing: the log had no ground truth (only simulated logs can be scored)"
+        )
+    for w in result.get("warnings", []):
+        _stderr_console().print(f"[yellow]warning:[/] {w}", markup=True, soft_wrap=True)
+    _stdout_console().print(format_eval(result), markup=False)
+    _stdout_console().print(f"wrote {layout.eval_json}")
+
+
+class ExportFormat(StrEnum):
+    csv = "csv"
+    geojson = "geojson"
+    json = "json"
+    html = "html"
+    revisit = "revisit"
+
+
+@app.command()
+@user_errors
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory (recon run … -o DIR)")],
+    fmt: Annotated[ExportFormat, typer.Option("--format", "-f", help="what to write")] = ExportFormat.csv,
+    out_name: Annotated[
+        str | None,
+        typer.Option("--out", "-o", help="file name inside DIR/exports (default: defects.<ext>)"),
+    ] = None,
+    standoff: Annotated[
+        float | None,
+        typer.Option("--standoff", help="revisit: camera distance from each defect, m (default: as flown)"),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", help="export TOML: \\[georeference] (overrides the log's) and \\[revisit]"),
+    ] = None,
+) -> None:
+    """Write the inspectors' defects (CSV + crops, GeoJSON, JSON, HTML report) or revisit waypoints."""
+    from aerial_common.config import load_config
+    from recon.layout import RunLayout
+    from review.export import ExportConfig, export_defects, export_revisit
+
+    cfg = load_config(config, ExportConfig) if config is not None else ExportConfig()
+    layout = RunLayout(run_dir)
+    layout.read_manifest()  # a one-line error for a directory that is not a run
+    if fmt is ExportFormat.revisit:
+        path = export_revisit(layout, out_name, standoff, georef=cfg.georef(), cfg=cfg.revisit)
+    else:
+        path = export_defects(layout, fmt.value, out_name, georef=cfg.georef())
+    _stdout_console().print(f"wrote {path}")
 
 
 def main() -> None:  # pragma: no cover - console entry point

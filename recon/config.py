@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from aerial_common.config import from_dict, load_config, spec
+from recon.dense import DenseConfig
 from recon.enhance import EnhanceConfig
 from recon.ingest import IngestConfig
 from recon.keyframes import KeyframeConfig
@@ -30,6 +31,7 @@ class ReconConfig:
     )
     enhance: EnhanceConfig = spec(default_factory=EnhanceConfig, doc="recon.enhance: CLAHE")
     sfm: SfmConfig = spec(default_factory=SfmConfig, doc="recon.sfm: COLMAP with pose priors")
+    dense: DenseConfig = spec(default_factory=DenseConfig, doc="recon.dense: depth maps, fusion, mesh")
     report: ReportConfig = spec(default_factory=ReportConfig, doc="recon.report: summary and plots")
 
 

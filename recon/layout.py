@@ -30,7 +30,7 @@ import numpy as np
 from aerial_common.errors import InputFileError, UserError
 from recon.frames import FrameRecord, atomic_write_text, read_frames_json, write_frames_csv, write_frames_json
 
-STAGES: tuple[str, ...] = ("ingest", "keyframes", "enhance", "sfm", "report")
+STAGES: tuple[str, ...] = ("ingest", "keyframes", "enhance", "sfm", "dense", "report")
 RUN_FORMAT = "aerial-inspector recon run"
 RUN_FORMAT_VERSION = 1
 
@@ -163,7 +163,7 @@ class RunLayout:
     # --- dense ----------------------------------------------------------------------------------------
     @property
     def dense_dir(self) -> Path:
-        return self.root / "dense"
+        return self.stage_dir("dense")
 
     @property
     def dense_workspace(self) -> Path:

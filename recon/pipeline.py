@@ -1,4 +1,5 @@
-"""`recon run` as a chain of stages over a run directory: ingest -> keyframes -> enhance -> sfm -> report.
+"""`recon run` as a chain of stages over a run directory: ingest -> keyframes -> enhance -> sfm -> dense ->
+report.
 
 Each stage is a function from artifacts on disk (through recon.layout) to artifacts on disk, returning its
 report; the runner writes that report last, with a resume key (a hash of the stage's configuration and of
@@ -35,6 +36,7 @@ from aerial_common.config import to_dict
 from aerial_common.errors import InputFileError, UserError
 from recon import ingest as ingest_mod
 from recon.config import ReconConfig
+from recon.dense import planned_steps, run_dense
 from recon.enhance import enhance_frames
 from recon.frames import FrameRecord, read_frames_json, write_frames_json
 from recon.keyframes import select_keyframes
@@ -265,6 +267,22 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     }
 
 
+def stage_dense(ctx: _Context) -> dict[str, Any]:
+    """sfm/model + registered frames -> dense/workspace (depth and normal maps), fused.ply, mesh.ply and
+    mesh_web.glb.
+
+    Never fails the run on a weak model: too few views, an empty fusion or an empty mesh are warnings, and the
+    sparse results stay as they are."""
+    frames = read_frames_json(ctx.layout.sfm_frames)
+    ctx.progress.begin("dense", "depth maps, fusion, mesh", planned_steps(frames))
+    try:
+        report, warnings = run_dense(ctx.layout, frames, ctx.cfg.dense, ctx.progress.advance)
+    finally:
+        ctx.progress.end()
+    ctx.warnings.extend(warnings)
+    return report
+
+
 def stage_report(ctx: _Context) -> dict[str, Any]:
     """Everything above -> report/report.json, summary.txt, centres.png, errors.png."""
     frames = read_frames_json(ctx.layout.sfm_frames)
@@ -277,6 +295,7 @@ _CHAIN: tuple[tuple[str, Callable[[_Context], dict[str, Any]], Callable[[ReconCo
     ("keyframes", stage_keyframes, lambda c: (c.keyframes, c.keyframe_stride_without_poses)),
     ("enhance", stage_enhance, lambda c: c.enhance),
     ("sfm", stage_sfm, lambda c: (c.sfm, c.enhance.enabled)),
+    ("dense", stage_dense, lambda c: c.dense),
     ("report", stage_report, lambda c: c.report),
 )
 assert tuple(name for name, _, _ in _CHAIN) == STAGES

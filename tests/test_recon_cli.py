@@ -201,11 +201,13 @@ def test_end_to_end_rerun_resumes_and_from_redoes(e2e, rendered_mission, fast_co
     layout = RunLayout(out)
     before = layout.frames_json.read_bytes()
     again = recon("run", *rendered_mission, "-o", out, "--config", fast_config)
-    assert again.exit_code == 0 and "ingest, keyframes, enhance, sfm, report already done" in again.output
+    assert (
+        again.exit_code == 0 and "ingest, keyframes, enhance, sfm, dense, report already done" in again.output
+    )
     assert layout.frames_json.read_bytes() == before
     key = json.loads(layout.stage_report("sfm").read_text())["key"]
     redo = recon("run", *rendered_mission, "-o", out, "--config", fast_config, "--from", "report")
-    assert redo.exit_code == 0 and "ingest, keyframes, enhance, sfm already done" in redo.output
+    assert redo.exit_code == 0 and "ingest, keyframes, enhance, sfm, dense already done" in redo.output
     assert json.loads(layout.stage_report("sfm").read_text())["key"] == key
 
 
@@ -225,7 +227,9 @@ def test_killed_job_resumes_without_losing_work(
     assert r.exit_code == 130 and "interrupted" in r.stderr
     layout = RunLayout(out)
     done = {s: layout.read_stage_report(s) is not None for s in STAGES}
-    assert done == {"ingest": True, "keyframes": True, "enhance": True, "sfm": False, "report": False}
+    assert done == {
+        "ingest": True, "keyframes": True, "enhance": True, "sfm": False, "dense": False, "report": False
+    }  # fmt: skip
     assert len(read_frames_json(layout.frames_json)) == 16  # the frames table of the last finished stage
     assert not list(out.rglob("*.tmp"))
     monkeypatch.undo()
@@ -398,3 +402,31 @@ def test_info_shows_topics_and_picks(ros2_log: Path, noise_log: Path) -> None:
 def test_default_config_file_matches_the_defaults() -> None:
     path = Path(__file__).resolve().parents[1] / "configs" / "recon.toml"
     assert load_recon_config(path) == ReconConfig() == load_recon_config(None)
+
+
+# --------------------------------------------------------------------------- export
+
+
+def test_export_writes_inside_the_run_and_refuses_escapes(
+    noise_log: Path, fast_config: Path, tmp_path: Path
+) -> None:
+    from review.records import DefectRecord
+    from review.store import DefectStore
+
+    out = tmp_path / "run"
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    layout = RunLayout(out)
+    with DefectStore(layout.defects_db) as store:
+        store.add(DefectRecord("crack", 4, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0), "approximate", note="<b>x</b>"))
+    r = recon("export", out, "--format", "json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads((layout.exports_dir / "defects.json").read_text())
+    [d] = doc["defects"]
+    assert d["category"] == "crack" and d["position_m"] == [1.0, 2.0, 3.0] and d["note"] == "<b>x</b>"
+    r = recon("export", out, "--format", "html", "-o", "report.html")
+    assert r.exit_code == 0 and "&lt;b&gt;x&lt;/b&gt;" in (layout.exports_dir / "report.html").read_text()
+    r = recon("export", out, "--format", "csv", "-o", "../evil.csv")
+    assert r.exit_code == 2 and error_line(r).startswith("error: export file name")
+    assert not (out / "evil.csv").exists() and not (tmp_path / "evil.csv").exists()
+    r = recon("export", tmp_path / "nothing", "--format", "json")
+    assert r.exit_code == 2 and "not a recon run directory" in error_line(r)

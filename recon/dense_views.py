@@ -1,0 +1,264 @@
+"""Source-view selection for dense stereo: for each registered (reference) view, the few neighbour views
+to match against, and the depth range to search, from the sparse model alone.
+
+Geometry is in the site frame (z up, metres); cameras are OpenCV (x right, y down, z forward), poses
+4x4 `world_from_cam`, intrinsics K in the OpenCV pixel-centre convention. Pure numpy: the pycolmap
+reading lives in recon/depth.py (`read_views`).
+
+Scoring follows MVSNet's view selection (Yao et al., ECCV 2018): a pair scores the sum, over the sparse
+points both views observe, of a piecewise Gaussian of the point's triangulation angle θ,
+exp(-(θ - θ0)² / (2σ²)) with σ = σ_below under θ0 and σ_above over it. Hard gates before scoring:
+- the median shared-point angle at least `min_triangulation_deg` (smaller: depth is noise);
+- the angle at the nearest surface (the largest shared-point angle, and the angle at the view's near
+  depth on its optical axis) at most `max_triangulation_deg`: an inspection view sees the structure near
+  and the terrain far, and a baseline chosen for the far points alone is far too wide for the structure
+  (the images too different, the disparity search too wide) — worse, a white structure has hardly any
+  sparse points, so only the near depth speaks for it;
+- the optical axes within `max_view_angle_deg`, and the baseline at least `min_baseline_axis_deg` from
+  either optical axis (rectification turns each image plane parallel to the baseline).
+A view that shares too few sparse points with every candidate falls back to the same angle gates at one
+scene point: its optical axis at the geometric mean of its depth range, which must project into the
+neighbour's image.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from aerial_common.config import spec
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class ViewSelectionConfig:
+    num_neighbors: int = spec(
+        3, lo=1, hi=16, doc="source views per reference view (SGBM pairs per map; measured: 3 beats 2)"
+    )
+    min_triangulation_deg: float = spec(
+        1.5, lo=0.1, hi=45.0, doc="median shared-point triangulation angle at least (smaller: depth is noise)"
+    )
+    max_triangulation_deg: float = spec(
+        20.0,
+        lo=1.0,
+        hi=90.0,
+        doc="triangulation angle at the nearest surface (nearest shared point, and the view's near depth "
+        "on its axis) at most: larger, the images look too different for block matching and the "
+        "disparity search gets wide",
+    )
+    best_triangulation_deg: float = spec(6.0, lo=0.5, hi=45.0, doc="θ0 of the score (MVSNet: 5)")
+    sigma_below_deg: float = spec(1.5, lo=0.1, hi=45.0, doc="score width under θ0 (MVSNet: 1)")
+    sigma_above_deg: float = spec(10.0, lo=0.1, hi=90.0, doc="score width over θ0 (MVSNet: 10)")
+    max_view_angle_deg: float = spec(35.0, lo=1.0, hi=90.0, doc="angle between the optical axes at most")
+    min_baseline_axis_deg: float = spec(
+        60.0,
+        lo=0.0,
+        hi=89.0,
+        doc="baseline at least this far from either optical axis: rectification turns each image plane "
+        "parallel to the baseline, by 90° minus this at most",
+    )
+    min_shared_points: int = spec(8, lo=1, hi=10000, doc="fewer shared sparse points: geometric fallback")
+    min_view_points: int = spec(5, lo=1, hi=10000, doc="sparse points a view must see for its depth range")
+    depth_percentiles: tuple[float, ...] = spec(
+        (2.0, 98.0), doc="(low, high) percentiles of the view's sparse-point depths for its depth range"
+    )
+    depth_margin: float = spec(0.25, lo=0.0, hi=0.95, doc="depth range widened by this fraction each way")
+    depth_min_m: float | None = spec(
+        None, lo=0.01, hi=1e5, doc="fixed near limit instead of the sparse points' (None: from points)"
+    )
+    depth_max_m: float | None = spec(None, lo=0.02, hi=1e6, doc="fixed far limit (None: from points)")
+
+    def validate(self) -> None:
+        if self.min_triangulation_deg >= self.max_triangulation_deg:
+            raise ValueError("min_triangulation_deg must be below max_triangulation_deg")
+        lo_hi = self.depth_percentiles
+        if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] < lo_hi[1] <= 100.0:
+            raise ValueError("depth_percentiles must be (low, high) with 0 <= low < high <= 100")
+        if self.depth_min_m is not None and self.depth_max_m is not None:
+            if self.depth_min_m >= self.depth_max_m:
+                raise ValueError("depth_min_m must be below depth_max_m")
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """A registered, undistorted (pinhole) view: name = image name in the workspace, K OpenCV."""
+
+    name: str
+    K: F64
+    width: int
+    height: int
+    world_from_cam: F64
+    point_ids: I64 = field(default_factory=lambda: np.zeros(0, np.int64))  # sparse points it observes
+
+    @property
+    def centre_m(self) -> F64:
+        return self.world_from_cam[:3, 3]
+
+    @property
+    def axis(self) -> F64:
+        return self.world_from_cam[:3, 2]
+
+    def depths_m(self, points_m: F64) -> F64:
+        """Depth (along +z_cam) of world points in this camera."""
+        R, c = self.world_from_cam[:3, :3], self.world_from_cam[:3, 3]
+        return (np.asarray(points_m, dtype=float) - c) @ R[:, 2]
+
+    def project(self, points_m: F64) -> tuple[F64, F64]:
+        """(pixels (N, 2) OpenCV, depth (N,)) of world points."""
+        R, c = self.world_from_cam[:3, :3], self.world_from_cam[:3, 3]
+        x = (np.asarray(points_m, dtype=float) - c) @ R
+        z = x[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (x @ self.K.T)[:, :2] / z[:, None]
+        return uv, z
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    name: str
+    score: float
+    triangulation_deg: float  # median over the shared points (or at the fallback scene point)
+    shared_points: int
+
+
+@dataclass(frozen=True)
+class Selection:
+    neighbours: dict[
+        str, list[Neighbour]
+    ]  # reference name -> its neighbours, best first (only views with any)
+    depth_range_m: dict[str, tuple[float, float]]  # reference name -> (near, far) along +z_cam
+    no_neighbours: list[str]  # views with a depth range but no usable neighbour
+    no_depth_range: list[str]  # views that see too few sparse points (and no fixed range configured)
+    fallback: list[str]  # views whose neighbours came from the geometric fallback
+
+    def pairs(self) -> int:
+        return sum(len(v) for v in self.neighbours.values())
+
+
+def _angle_deg(a: F64, b: F64) -> F64:
+    """Angle between row vectors (broadcast), degrees."""
+    na = np.linalg.norm(a, axis=-1)
+    nb = np.linalg.norm(b, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.sum(a * b, axis=-1) / (na * nb)
+    return np.degrees(np.arccos(np.clip(np.nan_to_num(c, nan=1.0), -1.0, 1.0)))
+
+
+def depth_range(view: View, points_m: F64, cfg: ViewSelectionConfig) -> tuple[float, float] | None:
+    """(near, far) in metres along +z_cam from the view's own sparse points, widened by the margin;
+    configured fixed limits override either end. None: too few points and no fixed range."""
+    near, far = cfg.depth_min_m, cfg.depth_max_m
+    if near is None or far is None:
+        if view.point_ids.size < cfg.min_view_points:
+            return None
+        z = view.depths_m(points_m[view.point_ids])
+        z = z[z > 0]
+        if z.size < cfg.min_view_points:
+            return None
+        lo, hi = np.percentile(z, cfg.depth_percentiles)
+        near = near if near is not None else float(lo) * (1.0 - cfg.depth_margin)
+        far = far if far is not None else float(hi) * (1.0 + cfg.depth_margin)
+    if not far > near > 0:
+        return None
+    return float(near), float(far)
+
+
+def _covisibility(sets: Sequence[I64], num_points: int) -> NDArray[np.int64]:
+    """(V, V) number of sparse points each pair of views both observe."""
+    from scipy.sparse import csr_matrix
+
+    rows = np.concatenate([np.full(s.size, k) for k, s in enumerate(sets)] or [np.zeros(0, int)])
+    cols = np.concatenate(list(sets) or [np.zeros(0, int)])
+    a = csr_matrix((np.ones(rows.size), (rows, cols)), shape=(len(sets), max(num_points, 1)))
+    return np.asarray((a @ a.T).toarray(), dtype=np.int64)
+
+
+def _score(theta_deg: F64, cfg: ViewSelectionConfig) -> float:
+    sigma = np.where(theta_deg <= cfg.best_triangulation_deg, cfg.sigma_below_deg, cfg.sigma_above_deg)
+    return float(np.sum(np.exp(-((theta_deg - cfg.best_triangulation_deg) ** 2) / (2.0 * sigma**2))))
+
+
+def _gates(ref: View, others: Sequence[View], cfg: ViewSelectionConfig) -> NDArray[np.bool_]:
+    """Pose-only gates: optical-axis angle and baseline direction (vectorised over `others`)."""
+    axes = np.array([o.axis for o in others])
+    base = np.array([o.centre_m for o in others]) - ref.centre_m
+    ok = _angle_deg(axes, ref.axis[None, :]) <= cfg.max_view_angle_deg
+    ok &= np.linalg.norm(base, axis=1) > 1e-6
+    for ax in (ref.axis[None, :], axes):
+        a = _angle_deg(base, ax)
+        ok &= np.minimum(a, 180.0 - a) >= cfg.min_baseline_axis_deg
+    return ok
+
+
+def select_neighbours(views: Sequence[View], points_m: F64, cfg: ViewSelectionConfig) -> Selection:
+    """Neighbours and depth ranges for every view (see the module docstring)."""
+    points_m = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    neighbours: dict[str, list[Neighbour]] = {}
+    ranges: dict[str, tuple[float, float]] = {}
+    no_nbr, no_range, fallback = [], [], []
+    sets = [np.unique(v.point_ids) for v in views]
+    shared_counts = _covisibility(sets, len(points_m))
+    for i, ref in enumerate(views):
+        rng = depth_range(ref, points_m, cfg)
+        if rng is None:
+            no_range.append(ref.name)
+            continue
+        ranges[ref.name] = rng
+        others = [j for j in range(len(views)) if j != i]
+        if not others:
+            no_nbr.append(ref.name)
+            continue
+        gated = [j for j, ok in zip(others, _gates(ref, [views[j] for j in others], cfg)) if ok]
+        # The nearest surface the view sees (un-widened near end) on its optical axis: the structure,
+        # which sparse points often miss (white tower) while the far terrain is full of them.
+        near_point = ref.centre_m + ref.axis * rng[0] / (1.0 - cfg.depth_margin)
+        near_theta = np.zeros(len(views))
+        if gated:
+            centres = np.array([views[j].centre_m for j in gated])
+            near_theta[gated] = _angle_deg(near_point - ref.centre_m, near_point[None, :] - centres)
+        cands: list[Neighbour] = []
+        for j in gated:
+            if shared_counts[i, j] < cfg.min_shared_points:
+                continue
+            shared = np.intersect1d(sets[i], sets[j], assume_unique=True)
+            p = points_m[shared]
+            theta = _angle_deg(p - ref.centre_m, p - views[j].centre_m)
+            med = float(np.median(theta))
+            near = max(float(np.max(theta)), float(near_theta[j]))
+            if med >= cfg.min_triangulation_deg and near <= cfg.max_triangulation_deg:
+                cands.append(Neighbour(views[j].name, _score(theta, cfg), med, int(shared.size)))
+        if not cands:
+            cands = _fallback(ref, [views[j] for j in gated], rng, cfg)
+            if cands:
+                fallback.append(ref.name)
+        if not cands:
+            no_nbr.append(ref.name)
+            continue
+        cands.sort(key=lambda n: (-n.score, n.name))
+        neighbours[ref.name] = cands[: cfg.num_neighbors]
+    return Selection(neighbours, ranges, no_nbr, no_range, fallback)
+
+
+def _fallback(
+    ref: View, others: Sequence[View], rng: tuple[float, float], cfg: ViewSelectionConfig
+) -> list[Neighbour]:
+    """Angle gates at one scene point on the reference's optical axis (geometric mean depth of its
+    range, which for a range from sparse points sits near their median) that must project inside the
+    neighbour's image."""
+    point = ref.centre_m + ref.axis * math.sqrt(rng[0] * rng[1])
+    out = []
+    for o in others:
+        theta = float(_angle_deg(point - ref.centre_m, point - o.centre_m))
+        if not cfg.min_triangulation_deg <= theta <= cfg.max_triangulation_deg:
+            continue
+        uv, z = o.project(point[None, :])
+        if not (z[0] > 0 and 0 <= uv[0, 0] < o.width and 0 <= uv[0, 1] < o.height):
+            continue
+        out.append(Neighbour(o.name, _score(np.array([theta]), cfg), theta, 0))
+    return out

@@ -1,0 +1,618 @@
+"""CPU depth and normal maps for the dense stage: rectified stereo (OpenCV SGBM) between each reference
+view and its neighbours, a per-pixel median of the pairs that agree, a geometric consistency filter
+across views, normals from the depth map, written into a COLMAP dense workspace.
+
+Conventions: depth in metres along +z of the reference camera (OpenCV axes, which COLMAP shares);
+normals unit vectors in the camera frame pointing towards the camera; K in the OpenCV pixel-centre
+convention (pixel (u, v) has its centre at integer u, v). COLMAP puts centres at +0.5, so K read from a
+COLMAP model loses 0.5 on cx, cy here (`read_views`); a map's pixel (row r, column c) is then the ray
+through OpenCV pixel (c, r), which is COLMAP's (c + 0.5, r + 0.5), as fusion expects. Poses are 4x4
+`world_from_cam` in the site frame.
+
+Two passes, both per view and independent, hence run in a process pool by recon/dense.py:
+1. photometric (`photometric_task`): SGBM on each (reference, neighbour) pair → depth in the reference,
+   the pairs combined per pixel → `<name>.photometric.bin`;
+2. geometric (`geometric_task`): each reference depth reprojected into the neighbours' photometric
+   maps, kept where at least `min_consistent` agree within `geom_rel_tol`; normals from it →
+   `<name>.geometric.bin` depth and normal maps (the ones `stereo_fusion` reads).
+Every map is written under a temporary name and renamed. A task whose output exists is skipped, which
+makes the passes resumable; recon/dense.py wipes the maps when the inputs or settings change.
+
+Traps handled here (FACTS.md): `stereoRectify` wants the translation shaped (3, 1); SGBM leaves its
+leftmost numDisparities columns invalid (the images are padded); `NormalMap.from_array` copies memory
+in COLMAP's planar layout (`write_normal_map` passes the planes). Import cv2 before pycolmap: with the
+reverse order cv2's PNG writer crashed the process (libpng/zlib clash, seen with cv2 5.1 / pycolmap 4.2.1).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2  # before pycolmap (see the module docstring)
+import numpy as np
+import pycolmap
+from numpy.typing import NDArray
+
+from aerial_common.config import spec
+from aerial_common.errors import InputFileError
+from recon.dense_views import View
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+_SGBM_MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+}
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    mode: Literal["sgbm", "sgbm_3way", "hh"] = spec(
+        "sgbm_3way", doc="OpenCV SGBM variant (3way: 5 paths, fastest; hh: 8 paths, slowest)"
+    )
+    block_size: int = spec(5, lo=1, hi=15, doc="SGBM matching block, px (odd)")
+    p1: float = spec(8.0, lo=0.0, hi=1000.0, doc="SGBM P1 = p1 x block² (small disparity changes)")
+    p2: float = spec(32.0, lo=0.0, hi=4000.0, doc="SGBM P2 = p2 x block² (jumps); must exceed p1")
+    uniqueness_ratio: int = spec(10, lo=0, hi=100, doc="SGBM: best cost must beat the second by this %")
+    speckle_window_px: int = spec(100, lo=0, hi=10000, doc="SGBM speckle filter region size (0: off)")
+    speckle_range_px: int = spec(2, lo=0, hi=64, doc="SGBM speckle filter disparity variation")
+    disp12_max_diff_px: int = spec(1, lo=-1, hi=64, doc="SGBM left-right check, px (-1: off)")
+    pre_filter_cap: int = spec(31, lo=1, hi=63, doc="SGBM prefilter clip")
+    scale: float = spec(
+        1.0,
+        lo=0.1,
+        hi=1.0,
+        doc="image scale for matching; maps are written at this scale (fusion rescales). Measured on the "
+        "sample (true poses, 80 low views): 1.0 → 2.9 cm median accuracy, 0.75 → 4.2 cm, 0.5 → 8.4 cm at "
+        "about 3.3x, 1.5x, 1x the time",
+    )
+    clahe_clip: float = spec(0.0, lo=0.0, hi=40.0, doc="CLAHE on the grey images before matching (0: off)")
+    max_num_disparities: int = spec(
+        192,
+        lo=16,
+        hi=1024,
+        doc="disparity search width cap, px (a wider range keeps the window holding most sparse points)",
+    )
+    max_rectified_growth: float = spec(
+        1.25, lo=1.0, hi=3.0, doc="rectified image may grow by this per side to keep the resolution"
+    )
+    min_disparity_px: float = spec(0.5, lo=0.0, hi=100.0, doc="smaller disparities (far, noisy) dropped")
+    pair_rel_tol: float = spec(0.02, lo=1e-4, hi=0.5, doc="pairs agree when within this of their median")
+    min_pair_agree: int = spec(1, lo=1, hi=16, doc="agreeing pairs a pixel needs in the photometric map")
+    geom_rel_tol: float = spec(0.01, lo=1e-4, hi=0.5, doc="geometric filter: relative depth agreement")
+    min_consistent: int = spec(1, lo=1, hi=16, doc="geometric filter: neighbour maps that must agree")
+    normal_window_px: int = spec(5, lo=1, hi=31, doc="masked box average of the points before normals, px")
+    max_depth_jump: float = spec(0.03, lo=1e-3, hi=1.0, doc="relative depth step that breaks a surface")
+    min_component_px: int = spec(30, lo=0, hi=100000, doc="valid regions smaller than this are dropped")
+
+    def validate(self) -> None:
+        if self.block_size % 2 == 0:
+            raise ValueError("block_size must be odd")
+        if self.p2 <= self.p1:
+            raise ValueError("p2 must exceed p1")
+
+
+# --------------------------------------------------------------------------- reading the sparse model
+
+
+def read_views(model_dir: Path) -> tuple[list[View], F64]:
+    """Registered views of an undistorted (pinhole) COLMAP model and its sparse points (site frame).
+    Point ids index the returned points array. Raises InputFileError for a non-pinhole camera."""
+    rec = pycolmap.Reconstruction(Path(model_dir))
+    ids = sorted(rec.points3D.keys())
+    index = {pid: k for k, pid in enumerate(ids)}
+    points = np.array([rec.points3D[p].xyz for p in ids], dtype=float).reshape(-1, 3)
+    views = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if not image.has_pose:
+            continue
+        cam = rec.cameras[image.camera_id]
+        if cam.model.name not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            raise InputFileError(f"{model_dir}: camera {cam.camera_id} is {cam.model.name}, not undistorted")
+        K = np.asarray(cam.calibration_matrix(), dtype=float).copy()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        world_from_cam = np.eye(4)
+        world_from_cam[:3, :] = np.asarray(image.cam_from_world().inverse().matrix(), dtype=float)
+        pids = np.array([index[p.point3D_id] for p in image.points2D if p.has_point3D()], dtype=np.int64)
+        views.append(View(image.name, K, int(cam.width), int(cam.height), world_from_cam, pids))
+    return views, points
+
+
+# --------------------------------------------------------------------------- map files
+
+
+def depth_map_path(workspace: Path, name: str, kind: str) -> Path:
+    return Path(workspace) / "stereo" / "depth_maps" / f"{name}.{kind}.bin"
+
+
+def normal_map_path(workspace: Path, name: str, kind: str) -> Path:
+    return Path(workspace) / "stereo" / "normal_maps" / f"{name}.{kind}.bin"
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def write_depth_map(path: Path, depth_m: F32) -> None:
+    """COLMAP depth map (metres along +z_cam, 0 = none), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    d = np.ascontiguousarray(depth_m, dtype=np.float32)
+    valid = d[d > 0]
+    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 0.0)
+    tmp = _tmp(path)
+    try:
+        pycolmap.DepthMap.from_array(d, lo, hi).write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_normal_map(path: Path, normals: F32) -> None:
+    """COLMAP normal map (H, W, 3) camera frame, atomically. `from_array` copies raw memory into
+    COLMAP's planar (channel-major) layout, so hand it the planes reshaped to (H, W, 3)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w, _ = normals.shape
+    planar = np.ascontiguousarray(np.asarray(normals, dtype=np.float32).transpose(2, 0, 1)).reshape(h, w, 3)
+    tmp = _tmp(path)
+    try:
+        pycolmap.NormalMap.from_array(planar).write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_depth_map(path: Path) -> F32:
+    dm = pycolmap.DepthMap()
+    dm.read(Path(path))
+    return np.asarray(dm.to_array(), dtype=np.float32)
+
+
+def read_colmap_array(path: Path) -> F32:
+    """Any COLMAP .bin map as (H, W, C) float32, parsed from the file (header "W&H&C&", planar data)."""
+    raw = Path(path).read_bytes()
+    head, pos = [], 0
+    for _ in range(3):
+        amp = raw.index(b"&", pos)
+        head.append(int(raw[pos:amp]))
+        pos = amp + 1
+    w, h, c = head
+    data = np.frombuffer(raw, dtype=np.float32, count=w * h * c, offset=pos)
+    return np.ascontiguousarray(data.reshape(c, h, w).transpose(1, 2, 0))
+
+
+def load_grey(path: Path, clahe_clip: float = 0.0) -> NDArray[np.uint8]:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputFileError(f"{path}: missing or unreadable image")
+    if clahe_clip > 0:
+        img = cv2.createCLAHE(clipLimit=clahe_clip, tileGridSize=(8, 8)).apply(img)
+    return img
+
+
+# --------------------------------------------------------------------------- stereo on one pair
+
+
+@dataclass(frozen=True)
+class MapGrid:
+    """A view at matching scale: the image size, the OpenCV K of the resized image, and the K under
+    which COLMAP's fusion reads the maps — it back-projects map pixel (column c, row r) as
+    K_colmap⁻¹ (c, r, 1) with K_colmap the camera's COLMAP K scaled by map size / image size
+    (src/colmap/mvs/fusion.cc), i.e. through OpenCV coordinate (c - 0.5, r - 0.5), not (c, r)."""
+
+    width: int
+    height: int
+    image_K: F64  # OpenCV convention for the resized image array
+    map_K: F64  # rays of map pixels: map_K⁻¹ (c, r, 1)
+
+
+def map_grid(K: F64, width: int, height: int, scale: float) -> MapGrid:
+    """The grid at `scale` of an image with OpenCV intrinsics K."""
+    w = max(1, round(width * scale))
+    h = max(1, round(height * scale))
+    sx, sy = w / width, h / height
+    colmap_K = np.asarray(K, dtype=float).copy()
+    colmap_K[:2, 2] += 0.5
+    map_K = np.diag([sx, sy, 1.0]) @ colmap_K
+    image_K = map_K.copy()
+    image_K[:2, 2] -= 0.5
+    return MapGrid(w, h, image_K, map_K)
+
+
+def load_scaled(path: Path, grid: MapGrid, clahe_clip: float = 0.0) -> NDArray[np.uint8]:
+    img = load_grey(path, clahe_clip)
+    if img.shape != (grid.height, grid.width):
+        img = cv2.resize(img, (grid.width, grid.height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def pixel_rays(K: F64, width: int, height: int, offset_px: float = 0.0) -> F64:
+    """(H, W, 3) rays K⁻¹ [c + offset, r + offset, 1] (z = 1) for every pixel (column c, row r)."""
+    u, v = np.meshgrid(np.arange(width, dtype=float) + offset_px, np.arange(height, dtype=float) + offset_px)
+    Ki = np.linalg.inv(K)
+    return np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
+
+
+@dataclass(frozen=True)
+class PairStats:
+    num_disparities: int
+    min_disparity: int
+    capped: bool  # the depth range needed more disparities than allowed: the far end was cut
+    seconds: float
+
+
+def pair_depth(
+    ref: NDArray[np.uint8],
+    nbr: NDArray[np.uint8],
+    K_ref: F64,
+    K_nbr: F64,
+    nbr_from_ref: F64,
+    depth_range_m: tuple[float, float],
+    cfg: DepthConfig,
+    point_depths_m: F64 | None = None,
+) -> tuple[F32, PairStats]:
+    """Depth (H, W) of the reference view from SGBM on the rectified pair; 0 where none. K_ref, K_nbr
+    are the OpenCV intrinsics of the image arrays; the output pixel (c, r) holds the depth along
+    the ray through OpenCV (c - 0.5, r - 0.5), the map convention of COLMAP's fusion (`MapGrid`).
+    When the depth range needs more than `max_num_disparities`, the search window is the one that
+    holds most of `point_depths_m` (the view's sparse points), else the near end.
+
+    The pair is rectified with `stereoRectify` (zero disparity at infinity); a mostly vertical baseline
+    is matched on transposed images and a neighbour on the left on mirrored ones, so SGBM always sees
+    the reference as the left image with positive disparities. The neighbour image is shifted by the
+    smallest disparity of the depth range and both are padded on the left by the search width, so the
+    whole reference has a disparity. Each reference pixel then takes the disparity at its rectified
+    position (nearest: no blending across depth edges)."""
+    t0 = time.perf_counter()
+    h, w = ref.shape
+    R = np.asarray(nbr_from_ref[:3, :3], dtype=float)
+    T = np.asarray(nbr_from_ref[:3, 3], dtype=float).reshape(3, 1)
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(
+        K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0
+    )
+    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
+    # Rectification turns both image planes (in-plane for a diagonal baseline, out of plane when the
+    # baseline leaves the image plane); alpha = 1 keeps every pixel by zooming out. Grow the output
+    # (up to max_rectified_growth per side) so the rectified focal length stays near the original.
+    grow = min(float(min(K_ref[0, 0], K_nbr[0, 0]) / max(P1[0, 0], 1e-9)), cfg.max_rectified_growth)
+    size = (w, h)
+    if grow > 1.02:
+        size = (int(math.ceil(w * grow)), int(math.ceil(h * grow)))
+        R1, R2, P1, P2, *_ = cv2.stereoRectify(
+            K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0,
+            newImageSize=size,
+        )  # fmt: skip
+        vertical = abs(P2[1, 3]) > abs(P2[0, 3])
+    f = float(P1[0, 0])
+    if not f > 0.5 * min(K_ref[0, 0], K_nbr[0, 0]):
+        # Rectification degenerated (baseline close to an optical axis): no usable pair.
+        return np.zeros((h, w), np.float32), PairStats(0, 0, False, time.perf_counter() - t0)
+    tx = float(P2[1, 3] if vertical else P2[0, 3]) / f  # rectified baseline, signed, m
+    mirror = tx > 0
+    baseline_m = abs(tx)
+
+    map_ref = cv2.initUndistortRectifyMap(K_ref, None, R1, P1, size, cv2.CV_32FC1)
+    map_nbr = cv2.initUndistortRectifyMap(K_nbr, None, R2, P2, size, cv2.CV_32FC1)
+    rect_ref = cv2.remap(ref, *map_ref, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    rect_nbr = cv2.remap(nbr, *map_nbr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    mask_ref = cv2.remap(np.full(ref.shape, 255, np.uint8), *map_ref, cv2.INTER_NEAREST, borderValue=0) > 0
+    mask_nbr = cv2.remap(np.full(nbr.shape, 255, np.uint8), *map_nbr, cv2.INTER_NEAREST, borderValue=0) > 0
+
+    def to_sgbm(a: NDArray) -> NDArray:
+        a = a.T if vertical else a
+        return np.ascontiguousarray(a[:, ::-1] if mirror else a)
+
+    def from_sgbm(a: NDArray) -> NDArray:
+        a = a[:, ::-1] if mirror else a
+        return np.ascontiguousarray(a.T if vertical else a)
+
+    L, Rn, mL, mR = (to_sgbm(a) for a in (rect_ref, rect_nbr, mask_ref, mask_nbr))
+
+    # Disparity range: depth in the rectified frame is the reference depth times (R1 ray)_z; bound it
+    # over the image corners and centre.
+    rays = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [w / 2, h / 2, 1]], float)
+    rz = (rays @ np.linalg.inv(K_ref).T @ R1.T)[:, 2]
+    near, far = depth_range_m
+    d_hi = f * baseline_m / (near * max(float(rz.min()), 1e-3))
+    d_lo = f * baseline_m / (far * float(rz.max()))
+    d_lo = max(d_lo, cfg.min_disparity_px)
+    if not d_hi > d_lo:  # the whole range is farther than the smallest usable disparity
+        return np.zeros((h, w), np.float32), PairStats(0, 0, False, time.perf_counter() - t0)
+    min_disp = int(math.floor(d_lo))
+    num = max(16, int(math.ceil((d_hi - min_disp + 1) / 16.0) * 16))
+    capped = num > cfg.max_num_disparities
+    if capped:
+        num = cfg.max_num_disparities
+        min_disp = _best_window(f * baseline_m, point_depths_m, d_lo, d_hi, num)
+    if min_disp >= L.shape[1]:
+        return np.zeros((h, w), np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
+
+    # Shift the neighbour right by min_disp so the search is [0, num); pad both left by num.
+    shifted = np.zeros_like(Rn)
+    shifted_m = np.zeros_like(mR)
+    if min_disp > 0:
+        shifted[:, min_disp:] = Rn[:, :-min_disp]
+        shifted_m[:, min_disp:] = mR[:, :-min_disp]
+    else:
+        shifted, shifted_m = Rn, mR
+    block = cfg.block_size
+    padw = num + block  # SGBM leaves about numDisparities + block/2 columns on the left unmatched
+    pad = ((0, 0), (padw, 0))
+    Lp = np.pad(L, pad)
+    Rp = np.pad(shifted, pad)
+    sgbm = cv2.StereoSGBM.create(
+        minDisparity=0,
+        numDisparities=num,
+        blockSize=block,
+        P1=int(cfg.p1 * block * block),
+        P2=int(cfg.p2 * block * block),
+        disp12MaxDiff=cfg.disp12_max_diff_px,
+        preFilterCap=cfg.pre_filter_cap,
+        uniquenessRatio=cfg.uniqueness_ratio,
+        speckleWindowSize=cfg.speckle_window_px,
+        speckleRange=cfg.speckle_range_px,
+        mode=_SGBM_MODES[cfg.mode],
+    )
+    raw = sgbm.compute(Lp, Rp)[:, padw:].astype(np.float32) / 16.0
+    ok = (raw >= 0) & mL
+    # The matched neighbour pixel must be a real (not border) pixel.
+    cols = np.arange(raw.shape[1])[None, :] - np.round(np.where(ok, raw, 0)).astype(int)
+    rows = np.broadcast_to(np.arange(raw.shape[0])[:, None], raw.shape)
+    ok &= cols >= 0
+    ok[ok] &= shifted_m[rows[ok], cols[ok]]
+    disp = np.where(ok, raw + min_disp, 0.0).astype(np.float32)
+    disp[disp < cfg.min_disparity_px] = 0.0
+    disp_rect = from_sgbm(disp)
+
+    # Back to the reference map grid (rays through OpenCV (c - 0.5, r - 0.5)).
+    ray = pixel_rays(K_ref, w, h, offset_px=-0.5) @ R1.T  # reference rays in the rectified frame
+    proj = ray @ P1[:3, :3].T
+    mx = (proj[..., 0] / proj[..., 2]).astype(np.float32)
+    my = (proj[..., 1] / proj[..., 2]).astype(np.float32)
+    d = cv2.remap(disp_rect, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_rect = np.where(d > 0, f * baseline_m / d, 0.0)
+        depth = np.where(d > 0, z_rect / ray[..., 2], 0.0)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth.astype(np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
+
+
+def _best_window(fb: float, point_depths_m: F64 | None, d_lo: float, d_hi: float, num: int) -> int:
+    """Start of the `num`-wide disparity window inside [d_lo, d_hi] holding most sparse points
+    (disparity = fb / depth); the near end without points."""
+    top = max(int(math.ceil(d_hi)) + 1 - num, 0)
+    if point_depths_m is None or len(point_depths_m) == 0:
+        return top
+    d = np.sort(fb / np.asarray(point_depths_m, dtype=float))
+    starts = np.clip(np.floor(d).astype(int), int(math.floor(d_lo)), top)
+    counts = np.searchsorted(d, starts + num, side="left") - np.searchsorted(d, starts, side="left")
+    return int(starts[int(np.argmax(counts))])
+
+
+# --------------------------------------------------------------------------- combining and filtering
+
+
+def combine_pairs(depths: Sequence[F32], rel_tol: float, min_agree: int) -> F32:
+    """Per pixel: the mean of the pair depths within `rel_tol` of their median, where at least
+    `min_agree` pairs do; 0 elsewhere."""
+    stack = np.stack([np.asarray(d, dtype=np.float32) for d in depths])
+    valid = stack > 0
+    n_valid = valid.sum(axis=0)
+    srt = np.sort(np.where(valid, stack, np.inf), axis=0)
+    lo = np.take_along_axis(srt, np.maximum((n_valid - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.take_along_axis(srt, np.minimum(n_valid // 2, len(stack) - 1)[None], axis=0)[0]
+    med = np.where(n_valid > 0, 0.5 * (lo + hi), 0.0)
+    agree = valid & (np.abs(stack - med[None]) <= rel_tol * med[None])
+    n = agree.sum(axis=0)
+    out = np.where(n > 0, np.sum(np.where(agree, stack, 0.0), axis=0) / np.maximum(n, 1), 0.0)
+    out[n < min_agree] = 0.0
+    return out.astype(np.float32)
+
+
+def consistency_counts(
+    depth_ref: F32,
+    K_ref: F64,
+    world_from_ref: F64,
+    others: Sequence[tuple[F32, F64, F64]],
+    rel_tol: float,
+) -> NDArray[np.int32]:
+    """For each reference pixel with depth: how many of the other views' depth maps `(depth, K,
+    world_from_cam)` see its 3-D point at the same depth (relative `rel_tol`; the best of the 2x2 pixels
+    around its projection, so slanted surfaces are not penalised for the sampling). K are map
+    intrinsics (`MapGrid.map_K`: map pixel (c, r) is the ray K⁻¹ (c, r, 1))."""
+    h, w = depth_ref.shape
+    count = np.zeros((h, w), np.int32)
+    vv, uu = np.nonzero(depth_ref > 0)
+    if vv.size == 0:
+        return count
+    rays = np.stack([uu, vv, np.ones_like(uu)], axis=1).astype(float) @ np.linalg.inv(K_ref).T
+    X_ref = rays * depth_ref[vv, uu][:, None].astype(float)
+    X_w = X_ref @ world_from_ref[:3, :3].T + world_from_ref[:3, 3]
+    for depth_o, K_o, world_from_o in others:
+        ho, wo = depth_o.shape
+        X_o = (X_w - world_from_o[:3, 3]) @ world_from_o[:3, :3]
+        z = X_o[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (X_o @ K_o.T)[:, :2] / z[:, None]
+        u0 = np.floor(uv[:, 0])
+        v0 = np.floor(uv[:, 1])
+        inside = (z > 0) & (u0 >= 0) & (v0 >= 0) & (u0 < wo - 1) & (v0 < ho - 1)
+        idx = np.nonzero(inside)[0]
+        ui, vi, zi = u0[idx].astype(int), v0[idx].astype(int), z[idx]
+        best = np.full(idx.size, np.inf)
+        for du in (0, 1):
+            for dv in (0, 1):
+                d = depth_o[vi + dv, ui + du].astype(float)
+                err = np.where(d > 0, np.abs(d - zi) / zi, np.inf)
+                best = np.minimum(best, err)
+        hit = idx[best <= rel_tol]
+        count[vv[hit], uu[hit]] += 1
+    return count
+
+
+def _drop_small_components(depth: F32, max_jump: float, min_px: int) -> F32:
+    """Remove connected valid regions (4-neighbours, depth steps under `max_jump`) smaller than
+    `min_px` — isolated mismatches that survive the filters."""
+    if min_px <= 1:
+        return depth
+    valid = depth > 0
+    # Break the mask at depth jumps so a small floater touching a large surface is still separated.
+    d = depth.astype(np.float32)
+    jump_x = np.zeros_like(valid)
+    jump_y = np.zeros_like(valid)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        jump_x[:, 1:] = np.abs(d[:, 1:] - d[:, :-1]) > max_jump * np.maximum(d[:, 1:], d[:, :-1])
+        jump_y[1:, :] = np.abs(d[1:, :] - d[:-1, :]) > max_jump * np.maximum(d[1:, :], d[:-1, :])
+    core = valid & ~jump_x & ~jump_y
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=4)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
+    out = depth.copy()
+    out[~keep[labels]] = 0.0
+    return out
+
+
+def normals_from_depth(depth: F32, K: F64, window_px: int, max_jump: float) -> F32:
+    """(H, W, 3) unit normals in the camera frame, facing the camera (n · X < 0): central differences of
+    the back-projected points after a masked box average of the points (an average of coplanar points
+    stays on the plane, so a plane keeps its exact normal, holes and borders included); zero where the
+    3x3 neighbourhood is not one surface (a missing neighbour or a relative depth step over
+    `max_jump`). K: map intrinsics (`MapGrid.map_K`)."""
+    d = depth.astype(np.float32)
+    h, w = d.shape
+    valid = (d > 0).astype(np.float32)
+    P = pixel_rays(K, w, h).astype(np.float32) * d[..., None]
+    if window_px > 1:
+        k = (window_px, window_px)
+        den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        num = cv2.boxFilter(P * valid[..., None], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Ps = np.where(den[..., None] > 0, num / den[..., None], 0.0).astype(np.float32)
+    else:
+        Ps = P
+    n = np.zeros((h, w, 3), np.float32)
+    dx = Ps[1:-1, 2:] - Ps[1:-1, :-2]
+    dy = Ps[2:, 1:-1] - Ps[:-2, 1:-1]
+    c = np.cross(dx, dy)
+    zc = d[1:-1, 1:-1]
+    ok = zc > 0
+    for sl in ((slice(1, -1), slice(2, None)), (slice(1, -1), slice(None, -2)),
+               (slice(2, None), slice(1, -1)), (slice(None, -2), slice(1, -1))):  # fmt: skip
+        zn = d[sl]
+        ok &= (zn > 0) & (np.abs(zn - zc) <= max_jump * zc)
+    norm = np.linalg.norm(c, axis=-1)
+    ok &= norm > 0
+    c = np.where(ok[..., None], c / np.maximum(norm, 1e-12)[..., None], 0.0)
+    facing = np.sum(c * P[1:-1, 1:-1], axis=-1) > 0
+    c[facing] *= -1.0
+    n[1:-1, 1:-1] = c
+    return n
+
+
+# --------------------------------------------------------------------------- the per-view tasks
+
+
+@dataclass(frozen=True)
+class PhotometricTask:
+    """One reference view's photometric pass (picklable: plain paths and arrays)."""
+
+    name: str
+    image: Path
+    K: F64
+    world_from_cam: F64
+    width: int
+    height: int
+    neighbours: tuple[tuple[str, Path, F64, F64, int, int], ...]  # (name, image, K, world_from_cam, w, h)
+    depth_range_m: tuple[float, float]
+    point_depths_m: F64  # depths of (a sample of) the sparse points the view sees
+    out: Path
+    cfg: DepthConfig
+    done: Path | None = None  # the view's final (geometric) map: when it exists there is nothing to do
+
+
+@dataclass(frozen=True)
+class GeometricTask:
+    name: str
+    K: F64  # OpenCV, full-size image
+    width: int
+    height: int
+    world_from_cam: F64
+    photometric: Path
+    neighbours: tuple[tuple[Path, F64, F64, int, int], ...]  # (photometric map, K, world_from_cam, w, h)
+    depth_out: Path
+    normal_out: Path
+    cfg: DepthConfig
+
+
+@dataclass(frozen=True)
+class TaskStats:
+    name: str
+    skipped: bool  # the output existed (resumed)
+    seconds: float
+    valid_fraction: float  # of the map written (nan when skipped)
+    pairs: int = 0
+    capped_pairs: int = 0
+
+
+def photometric_task(task: PhotometricTask) -> TaskStats:
+    if task.out.is_file() or (task.done is not None and task.done.is_file()):
+        return TaskStats(task.name, True, 0.0, float("nan"))
+    t0 = time.perf_counter()
+    cfg = task.cfg
+    grid = map_grid(task.K, task.width, task.height, cfg.scale)
+    ref = load_scaled(task.image, grid, cfg.clahe_clip)
+    depths, capped = [], 0
+    for _, path, K_n, world_from_n, w_n, h_n in task.neighbours:
+        grid_n = map_grid(K_n, w_n, h_n, cfg.scale)
+        nbr = load_scaled(path, grid_n, cfg.clahe_clip)
+        nbr_from_ref = np.linalg.inv(world_from_n) @ task.world_from_cam
+        d, st = pair_depth(
+            ref, nbr, grid.image_K, grid_n.image_K, nbr_from_ref, task.depth_range_m, cfg, task.point_depths_m
+        )
+        depths.append(d)
+        capped += st.capped
+    depth = combine_pairs(depths, cfg.pair_rel_tol, min(cfg.min_pair_agree, len(depths)))
+    write_depth_map(task.out, depth)
+    return TaskStats(
+        task.name, False, time.perf_counter() - t0, float(np.mean(depth > 0)), len(depths), capped
+    )
+
+
+def geometric_task(task: GeometricTask) -> TaskStats:
+    if task.depth_out.is_file() and task.normal_out.is_file():
+        return TaskStats(task.name, True, 0.0, float("nan"))
+    t0 = time.perf_counter()
+    cfg = task.cfg
+    grid = map_grid(task.K, task.width, task.height, cfg.scale)
+    depth = read_depth_map(task.photometric)
+    others = [
+        (read_depth_map(p), map_grid(K, w, h, cfg.scale).map_K, T)
+        for p, K, T, w, h in task.neighbours
+        if p.is_file()
+    ]
+    count = consistency_counts(depth, grid.map_K, task.world_from_cam, others, cfg.geom_rel_tol)
+    depth = np.where(count >= min(cfg.min_consistent, max(len(others), 1)), depth, 0.0).astype(np.float32)
+    if not others:
+        depth[:] = 0.0
+    depth = _drop_small_components(depth, cfg.max_depth_jump, cfg.min_component_px)
+    normals = normals_from_depth(depth, grid.map_K, cfg.normal_window_px, cfg.max_depth_jump)
+    depth[~np.any(normals != 0, axis=-1)] = 0.0
+    # Normals first: fusion lists a view by its depth map, so the depth map is the "done" marker.
+    write_normal_map(task.normal_out, normals)
+    write_depth_map(task.depth_out, depth)
+    return TaskStats(task.name, False, time.perf_counter() - t0, float(np.mean(depth > 0)))
+
+
+def init_worker() -> None:
+    """Pool initialiser: one OpenCV thread per worker process (the pool is the parallelism)."""
+    cv2.setNumThreads(1)

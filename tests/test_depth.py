@@ -1,0 +1,159 @@
+"""CPU depth maps against ground truth: SGBM pairs (left, right and vertical neighbours) on rendered images
+with known poses, the pair combination, the geometric consistency filter on injected wrong depths,
+normals of a known plane, the map convention of COLMAP's fusion, and the map files (the NormalMap
+planar-layout trap)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from aerial_common.frames import look_at
+from recon import depth as dm
+from recon.depth import DepthConfig
+from tests.synthetic_scene import TOWER_XY_M, helix_poses, make_scene, pinhole_K
+
+W, H = 320, 240
+
+
+def true_depth(scene, world_from_cam: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Depth along +z_cam through every map pixel (rays map_K⁻¹ (c, r, 1)); 0 where the ray misses."""
+    import open3d as o3d
+
+    rays_cam = dm.pixel_rays(K, w, h).reshape(-1, 3)
+    dirs = rays_cam @ world_from_cam[:3, :3].T
+    rays = np.hstack([np.broadcast_to(world_from_cam[:3, 3], dirs.shape), dirs]).astype(np.float32)
+    t = scene._raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(h, w)
+    return np.where(np.isfinite(t), t, 0.0).astype(np.float32)  # rays have z = 1: t is the depth
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(7)
+    sc = make_scene(rng)
+    K = pinhole_K(W, H)
+    poses = helix_poses(24, turns=1.0)[3:8]
+    # A view straight above the middle one: a vertical baseline (transposed matching).
+    above = look_at(poses[2][:3, 3] + [0.0, 0.0, 1.2], (*TOWER_XY_M, poses[2][2, 3] - 0.2)).matrix()
+    poses.append(above)
+    grey = [cv2.cvtColor(sc.render(T, K, W, H), cv2.COLOR_RGB2GRAY) for T in poses]
+    return sc, K, poses, grey
+
+
+def _rel_err(d: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
+    m = (d > 0) & (gt > 0)
+    err = np.abs(d[m] - gt[m]) / gt[m]
+    return float(np.median(err)), float(m.mean()), float(np.mean(err > 0.05))
+
+
+@pytest.mark.parametrize(
+    ("nbr", "max_median"), [(1, 0.006), (3, 0.006), (5, 0.012)], ids=["left", "right", "above"]
+)
+def test_pair_depth_matches_truth(scene, nbr: int, max_median: float) -> None:
+    sc, K, poses, grey = scene
+    grid = dm.map_grid(K, W, H, 1.0)
+    gt = true_depth(sc, poses[2], grid.map_K, W, H)
+    T = np.linalg.inv(poses[nbr]) @ poses[2]
+    d, st = dm.pair_depth(
+        grey[2], grey[nbr], grid.image_K, grid.image_K, T, (3.0, 32.0), DepthConfig(scale=1.0)
+    )
+    med, valid, bad = _rel_err(d, gt)
+    assert not st.capped
+    assert med < max_median  # left/right measured 0.45 %, above (transposed) 0.8 %
+    assert valid > 0.45
+    assert bad < 0.15
+
+
+def test_half_scale_pairs_and_combination(scene) -> None:
+    sc, K, poses, grey = scene
+    cfg = DepthConfig(scale=0.5)
+    grid = dm.map_grid(K, W, H, 0.5)
+    small = [cv2.resize(g, (grid.width, grid.height), interpolation=cv2.INTER_AREA) for g in grey]
+    gt = true_depth(sc, poses[2], grid.map_K, grid.width, grid.height)
+    pairs = [
+        dm.pair_depth(small[2], small[j], grid.image_K, grid.image_K, np.linalg.inv(poses[j]) @ poses[2],
+                      (3.0, 32.0), cfg)[0]
+        for j in (1, 3)
+    ]  # fmt: skip
+    both = dm.combine_pairs(pairs, rel_tol=0.02, min_agree=2)
+    one = dm.combine_pairs(pairs, rel_tol=0.02, min_agree=1)
+    med2, valid2, bad2 = _rel_err(both, gt)
+    med1, valid1, bad1 = _rel_err(one, gt)
+    assert med2 < 0.012 and med1 < 0.015
+    assert valid1 > valid2 > 0.3  # requiring agreement trades coverage ...
+    assert bad2 < 0.5 * bad1  # ... for fewer gross errors
+
+
+def test_combine_pairs_median_of_consistent() -> None:
+    a = np.array([[10.0, 10.0, 0.0, 5.0]], np.float32)
+    b = np.array([[10.1, 20.0, 0.0, 0.0]], np.float32)
+    c = np.array([[9.9, 10.05, 0.0, 0.0]], np.float32)
+    out = dm.combine_pairs([a, b, c], rel_tol=0.02, min_agree=2)
+    assert out[0, 0] == pytest.approx(10.0, abs=1e-4)
+    assert out[0, 1] == pytest.approx(10.025, abs=1e-4)  # 20 rejected, the other two averaged
+    assert out[0, 2] == 0.0 and out[0, 3] == 0.0  # none / only one
+
+
+def test_consistency_filter_rejects_injected_depths(scene) -> None:
+    sc, K, poses, _ = scene
+    grid = dm.map_grid(K, W, H, 1.0)
+    maps = {i: true_depth(sc, poses[i], grid.map_K, W, H) for i in (1, 2, 3)}
+    ref = maps[2].copy()
+    rng = np.random.default_rng(1)
+    wrong = np.zeros(ref.shape, bool)
+    wrong[60:140, 100:220] = True
+    wrong &= ref > 0
+    ref[wrong] *= rng.uniform(1.1, 1.5, wrong.sum()).astype(np.float32)
+    others = [(maps[i], grid.map_K, poses[i]) for i in (1, 3)]
+    count = dm.consistency_counts(ref, grid.map_K, poses[2], others, rel_tol=0.01)
+    good = (ref > 0) & ~wrong
+    assert np.mean(count[wrong] >= 1) < 0.02
+    assert np.mean(count[good] >= 1) > 0.85  # the rest: occluded or outside both neighbours
+
+
+def test_normals_of_a_plane_face_the_camera() -> None:
+    K = pinhole_K(160, 120)
+    grid = dm.map_grid(K, 160, 120, 1.0)
+    n_true = np.array([0.3, -0.2, -1.0])
+    n_true /= np.linalg.norm(n_true)
+    rays = dm.pixel_rays(grid.map_K, 160, 120)
+    # Plane n·X = -5 (5 m from the camera, facing it): depth = -5 / (n·ray).
+    depth = (-5.0 / (rays @ n_true)).astype(np.float32)
+    depth[:, :20] = 0.0  # a hole: no normals at its border
+    n = dm.normals_from_depth(depth, grid.map_K, window_px=5, max_jump=0.03)
+    ok = np.any(n != 0, axis=-1)
+    assert ok.mean() > 0.8
+    assert not ok[:, :21].any()
+    cos = n[ok] @ n_true
+    assert np.min(cos) > np.cos(np.radians(0.5))
+    P = rays * depth[..., None]
+    assert np.all(np.sum(n[ok] * P[ok], axis=-1) < 0)  # towards the camera
+
+
+def test_map_grid_follows_fusion_convention() -> None:
+    K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+    g = dm.map_grid(K, 640, 480, 0.5)
+    assert (g.width, g.height) == (320, 240)
+    # COLMAP K (cx + 0.5 = 320) scaled by map size / image size, as fusion scales it.
+    np.testing.assert_allclose(g.map_K, [[250.0, 0, 160.0], [0, 250.0, 120.0], [0, 0, 1]])
+    np.testing.assert_allclose(g.image_K[:2, 2], [159.5, 119.5])  # OpenCV K of the resized image
+
+
+def test_map_files_round_trip_in_colmap_layout(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1.0, 9.0, (30, 40)).astype(np.float32)
+    depth[0, 0] = 0.0
+    normals = rng.normal(size=(30, 40, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    dpath = tmp_path / "stereo" / "depth_maps" / "a" / "x.jpg.geometric.bin"
+    npath = tmp_path / "stereo" / "normal_maps" / "a" / "x.jpg.geometric.bin"
+    dm.write_depth_map(dpath, depth)
+    dm.write_normal_map(npath, normals)
+    np.testing.assert_array_equal(dm.read_depth_map(dpath), depth)
+    np.testing.assert_array_equal(dm.read_colmap_array(dpath)[..., 0], depth)
+    # The file holds the planes (what COLMAP reads): channel k of pixel (r, c) is normals[r, c, k].
+    np.testing.assert_array_equal(dm.read_colmap_array(npath), normals)
+    assert sorted(p.name for p in dpath.parent.iterdir()) == ["x.jpg.geometric.bin"]  # no temp left
