@@ -4,10 +4,15 @@ Part 1 — SfM. Keyframes are rendered (tests/synthetic_scene.py, 640x480, ray c
 a textured tower: N frames for one turn and 2N for two turns at the same spacing (a mission twice as
 long). The camera-centre priors are the true centres plus Gaussian noise (σ per axis, default 0.3 m).
 On the same images, in the same run:
-- ours: known intrinsics, priors with covariance, SIFT, spatial matching on the priors (3-D) plus
-  per-agent sequential neighbours, incremental mapping with prior-weighted BA, final prior BA;
-- baseline: the same database and SIFT, exhaustive matching, incremental mapping without priors,
-  then a robust similarity onto the prior positions (align_reconstruction_to_locations).
+- ours (SfmConfig defaults): known intrinsics, priors with covariance, SIFT without the 2x upsampled
+  octave (first_octave 0), spatial matching on the priors (3-D) plus per-agent sequential neighbours,
+  mapping from the prior poses (triangulation, robust prior-weighted BA, re-triangulation), final
+  robust prior BA;
+- baseline (plain COLMAP): the same database and intrinsics, COLMAP's default SIFT (first_octave -1),
+  exhaustive matching, incremental mapping without priors, then a robust similarity onto the prior
+  positions (align_reconstruction_to_locations).
+`--ours-incremental` also runs our pairing and priors with COLMAP's incremental mapper and default
+SIFT (the previous pipeline), to separate the effect of the SIFT settings and of the mapper.
 The table gives the time per sub-step, end to end, registered frames, camera-centre error against the
 truth (RMSE / median) for ours, the baseline and the priors, and the time ratios baseline / ours.
 
@@ -58,7 +63,9 @@ def _steps(res: SfmResult, key: str = "timings_s") -> dict[str, float]:
     }
 
 
-def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) -> None:
+def bench_sfm(
+    root: Path, n: int, sigma_m: float, seed: int, max_features: int, with_incremental: bool
+) -> None:
     rng = np.random.default_rng(seed)
     scene = make_scene(rng)
     poses = helix_poses(2 * n, radius_m=6.0, z0_m=1.5, z1_m=4.5, turns=2.0)
@@ -79,18 +86,29 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) 
     ours_cfg = SfmConfig(num_threads=2, seed=seed, sift_max_num_features=max_features)
     base_cfg = dataclasses.replace(
         ours_cfg,
+        sift_extractor="colmap",
+        sift_first_octave=-1,  # COLMAP's default
+        mapper="incremental",
+        reprojection_loss="trivial",
         pairing="exhaustive",
         use_prior_position=False,
         align_without_priors=True,
         sequential_overlap=0,
         ba_global_ratio=1.1,  # COLMAP's default
     )
+    methods = [("baseline", base_cfg), ("ours", ours_cfg)]
+    if with_incremental:
+        inc_cfg = dataclasses.replace(
+            ours_cfg, sift_extractor="colmap", mapper="incremental", reprojection_loss="trivial"
+        )
+        methods.append(("ours-inc", inc_cfg))
+    names = [m for m, _ in methods]
     rows = []
     for count in (n, 2 * n):
         frames = ds.frames[:count]
         log = root / f"colmap_{count}.log"
         res = {}
-        for name, cfg in (("baseline", base_cfg), ("ours", ours_cfg)):
+        for name, cfg in methods:
             res[name] = run_sfm(frames, ds.image_dir, root / f"{name}_{count}", cfg, log)
             print(
                 f"  N={count} {name}: done in {res[name].stats['timings_s']['total']:.1f} s, "
@@ -107,23 +125,25 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) 
         f"SIFT cap {max_features}, 2 threads"
     )
     print(
-        f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'pairs':>7}{'points':>8}{'reproj px':>10}"
+        f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'kp/frame':>9}{'pairs':>7}{'points':>8}"
+        f"{'reproj px':>10}"
         f"{'RMSE m':>9}{'median m':>9}{'max m':>8}"
     )
     for count, res, ids in rows:
-        for name in ("baseline", "ours"):
+        for name in names:
             r = res[name]
             e = pose_errors(r.frames, truth, "refined")
             models = "/".join(str(m["registered"]) for m in r.stats["models"]) or "-"
             pairs = r.stats["pairing"]["verified_pairs"]
             print(
-                f"{count:>4} {name:<9}{r.num_registered:>11}{models:>8}{pairs:>7}"
+                f"{count:>4} {name:<9}{r.num_registered:>11}{models:>8}"
+                f"{r.stats['keypoints'] / len(r.frames):>9.0f}{pairs:>7}"
                 f"{r.stats['points']:>8}{r.stats['mean_reprojection_error_px']:>10.3f}"
                 f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
             )
         p = pose_errors(res["ours"].frames, truth, "prior", frame_ids=ids)
         print(
-            f"{count:>4} {'priors':<9}{'':>44}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
+            f"{count:>4} {'priors':<9}{'':>53}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
             f"{p.centre_max_m:>8.3f}"
         )
     for key, label in (("timings_s", "wall time"), ("cpu_s", "CPU time, all threads")):
@@ -131,19 +151,26 @@ def bench_sfm(root: Path, n: int, sigma_m: float, seed: int, max_features: int) 
         print(f"{label} per sub-step, s")
         print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>16}" for s in STEPS))
         for count, res, _ in rows:
-            for name in ("baseline", "ours"):
+            for name in names:
                 st = _steps(res[name], key)
                 print(f"{count:>4} {name:<9}" + "".join(f"{st[s]:>16.2f}" for s in STEPS))
         print(f"ratio baseline / ours ({label})")
-        print(f"{'N':>4}" + "".join(f"{s:>16}" for s in ("match", "match+map", "total")))
+        print(
+            f"{'N':>4} {'method':<9}"
+            + "".join(f"{s:>16}" for s in ("extract", "match", "match+map", "total"))
+        )
         for count, res, _ in rows:
-            b, o = _steps(res["baseline"], key), _steps(res["ours"], key)
-            mm_b = b["match"] + b["mapping"] + b["align/final BA"]
-            mm_o = o["match"] + o["mapping"] + o["align/final BA"]
-            print(
-                f"{count:>4}{b['match'] / o['match']:>16.2f}{mm_b / mm_o:>16.2f}"
-                f"{b['total'] / o['total']:>16.2f}"
-            )
+            b = _steps(res["baseline"], key)
+            for name in names[1:]:
+                o = _steps(res[name], key)
+                mm_b = b["match"] + b["mapping"] + b["align/final BA"]
+                mm_o = o["match"] + o["mapping"] + o["align/final BA"]
+                ratios = (b["extract"] / o["extract"], b["match"] / o["match"], mm_b / mm_o)
+                print(
+                    f"{count:>4} {name:<9}"
+                    + "".join(f"{r:>16.2f}" for r in ratios)
+                    + f"{b['total'] / o['total']:>16.2f}"
+                )
     print(f"peak RSS {_peak_rss_mib():.0f} MiB (ru_maxrss, whole process)")
 
 
@@ -183,7 +210,11 @@ def bench_clahe(root: Path, seed: int, n: int = 12, noise_dn: float = 1.0) -> No
         for peak in peaks:
             for kind in ("orig", "clahe"):
                 sfm_cfg = SfmConfig(
-                    num_threads=2, seed=seed, sift_max_num_features=16384, sift_peak_threshold=peak
+                    num_threads=2,
+                    seed=seed,
+                    sift_extractor="colmap",  # the keypoint counts are COLMAP's SIFT's
+                    sift_max_num_features=16384,
+                    sift_peak_threshold=peak,
                 )
                 res = run_sfm(ds.frames, d / kind, d / f"sfm_{kind}_{peak}", sfm_cfg, d / "colmap.log")
                 kp = float(np.mean(list(colmap.keypoint_counts(res.database_path).values())))
@@ -202,11 +233,12 @@ def main() -> None:
     ap.add_argument("--features", type=int, default=2048, help="SIFT features per frame, both methods")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the artifacts here")
     ap.add_argument("--skip-clahe", action="store_true")
+    ap.add_argument("--ours-incremental", action="store_true", help="also run the previous pipeline")
     args = ap.parse_args()
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
     root.mkdir(parents=True, exist_ok=True)
     try:
-        bench_sfm(root, args.n, args.sigma, args.seed, args.features)
+        bench_sfm(root, args.n, args.sigma, args.seed, args.features, args.ours_incremental)
         if not args.skip_clahe:
             bench_clahe(root, args.seed)
     finally:

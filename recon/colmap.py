@@ -21,12 +21,16 @@ import os
 import shutil
 import sys
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 from numpy.typing import NDArray
+
+from aerial_common.errors import InputFileError
 
 F64 = NDArray[np.float64]
 
@@ -35,6 +39,7 @@ __all__ = [
     "ImageSpec",
     "SiftOptions",
     "MapperOptions",
+    "TriangulationOptions",
     "Similarity",
     "SparseModel",
     "camera_from_opencv",
@@ -43,12 +48,15 @@ __all__ = [
     "colmap_log",
     "create_database",
     "extract_sift",
+    "extract_sift_opencv",
     "match_spatial",
     "match_pairs",
     "match_exhaustive",
     "database_counts",
     "keypoint_counts",
+    "read_features",
     "incremental_map",
+    "seed_from_poses",
     "read_model",
 ]
 
@@ -210,6 +218,16 @@ def database_counts(db_path: Path) -> dict[str, int]:
         }
 
 
+def read_features(db_path: Path, name: str) -> tuple[F64, NDArray[np.uint8]]:
+    """Keypoints (N, 6: x, y in COLMAP pixels and the affine frame a11 a12 a21 a22) and descriptors
+    (N, 128 bytes) of the named image."""
+    with pycolmap.Database.open(Path(db_path)) as db:
+        image = db.read_image_with_name(name)
+        kp = np.asarray(db.read_keypoints(image.image_id), dtype=float)
+        desc = np.asarray(db.read_descriptors(image.image_id).data, dtype=np.uint8)
+    return kp, desc
+
+
 def keypoint_counts(db_path: Path) -> dict[str, int]:
     """Image name -> number of SIFT keypoints."""
     with pycolmap.Database.open(Path(db_path)) as db:
@@ -225,6 +243,7 @@ class SiftOptions:
     max_num_features: int = 8192
     peak_threshold: float = 0.02 / 3.0  # COLMAP's default
     max_image_size: int = 0  # 0: full size
+    first_octave: int = -1  # COLMAP's default -1 upsamples the image 2x first; 0 does not (4x less work)
 
 
 def _threads(n: int) -> int:
@@ -239,6 +258,7 @@ def extract_sift(db_path: Path, image_dir: Path, names: Sequence[str], opts: Sif
     eo.max_image_size = opts.max_image_size if opts.max_image_size > 0 else -1
     eo.sift.max_num_features = opts.max_num_features
     eo.sift.peak_threshold = opts.peak_threshold
+    eo.sift.first_octave = opts.first_octave
     pycolmap.extract_features(
         Path(db_path),
         Path(image_dir),
@@ -247,6 +267,71 @@ def extract_sift(db_path: Path, image_dir: Path, names: Sequence[str], opts: Sif
         extraction_options=eo,
         device=pycolmap.Device.cpu,
     )
+
+
+def _opencv_sift(path: Path, opts: SiftOptions) -> tuple[np.ndarray, np.ndarray]:
+    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if grey is None:
+        raise InputFileError(f"{path}: not a readable image")
+    factor = 1.0
+    if opts.max_image_size > 0 and max(grey.shape) > opts.max_image_size:
+        factor = opts.max_image_size / max(grey.shape)
+        size = (round(grey.shape[1] * factor), round(grey.shape[0] * factor))
+        grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    # OpenCV divides contrastThreshold by the number of layers per octave; VLFeat's (COLMAP's) peak
+    # threshold is the DoG value itself: same detector threshold at 3x (measured: similar counts).
+    # enable_precise_upscale: the default 2x upsampling shifts every keypoint by +0.25 px (measured
+    # against COLMAP's SIFT on Gaussian blobs at known centres).
+    sift = cv2.SIFT_create(
+        nfeatures=opts.max_num_features,
+        contrastThreshold=3.0 * opts.peak_threshold,
+        edgeThreshold=10.0,
+        enable_precise_upscale=True,
+    )
+    kps, desc = sift.detectAndCompute(grey, None)
+    if not kps:
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+    # COLMAP: pixel centres at +0.5 (pixel edges at integers, so a downscale maps by the factor alone).
+    xy = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / factor
+    # OpenCV's size is the diameter of the neighbourhood; its angle is in degrees, clockwise in the
+    # image (y down) — the same sense as COLMAP's affine frame columns.
+    scale = np.array([k.size for k in kps]) / (2.0 * factor)
+    ang = np.radians([k.angle for k in kps])
+    c, s = scale * np.cos(ang), scale * np.sin(ang)
+    keypoints = np.column_stack([xy, c, -s, s, c]).astype(np.float32)
+    # RootSIFT (COLMAP's L1_ROOT normalisation) scaled to COLMAP's unsigned-byte range: 512 x unit L2.
+    d = np.asarray(desc, dtype=np.float64)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    d = np.sqrt(d)
+    return keypoints, np.minimum(np.round(512.0 * d), 255).astype(np.uint8)
+
+
+def extract_sift_opencv(db_path: Path, image_dir: Path, names: Sequence[str], opts: SiftOptions) -> None:
+    """SIFT by OpenCV (about 3x less CPU than COLMAP's CPU SIFT at 640x480, measured) written into the
+    database in COLMAP's conventions: keypoints as affine frames with pixel centres at +0.5, RootSIFT
+    descriptors as unsigned bytes. OpenCV's SIFT always works on the 2x upsampled image (COLMAP's
+    first_octave -1); `first_octave` is ignored. The descriptor layout differs from COLMAP's, so
+    every image of a database must come from the same extractor."""
+    image_dir = Path(image_dir)
+    with pycolmap.Database.open(Path(db_path)) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+    missing = [n for n in names if n not in ids]
+    if missing:
+        raise ValueError(f"{db_path}: image {missing[0]!r} is not in the database")
+    saved = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # parallel over images instead: no nested thread pools
+    try:
+        workers = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            results = pool.map(lambda n: _opencv_sift(image_dir / n, opts), names)
+            with pycolmap.Database.open(Path(db_path)) as db:
+                for name, (kp, desc) in zip(names, results):
+                    db.write_keypoints(ids[name], kp)
+                    db.write_descriptors(
+                        ids[name], pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc)
+                    )
+    finally:
+        cv2.setNumThreads(saved)
 
 
 def _matching(num_threads: int) -> pycolmap.FeatureMatchingOptions:
@@ -383,20 +468,40 @@ class SparseModel:
         return Similarity(scale, m[:3, :3] / scale, m[:3, 3].copy())
 
     def refine_with_priors(
-        self, db_path: Path, robust: bool, refine_intrinsics: bool, num_threads: int
+        self,
+        db_path: Path,
+        robust: bool,
+        refine_intrinsics: bool,
+        num_threads: int,
+        reprojection_loss: str = "trivial",
+        reprojection_loss_scale_px: float = 1.0,
+        prior_sigma_floor_m: float = 0.0,
+        max_num_iterations: int = 100,
+        function_tolerance: float = 1e-6,
     ) -> dict[str, float | str]:
         """One more global bundle adjustment of all registered images with the database's position
         priors, run to convergence. The mapper's last adjustment leaves the model short of the
         prior-weighted optimum in its gauge (7 similarity degrees of freedom that only the priors
-        fix); measured on the synthetic tower: camera-centre error 0.23 → 0.17 m with 0.3 m priors."""
+        fix); measured on the synthetic tower: camera-centre error 0.23 → 0.17 m with 0.3 m priors.
+
+        `reprojection_loss` ("trivial", "cauchy", "soft_l1", "huber"; scale in pixels) bounds the
+        pull of wrong matches that survived the mapper's 4 px filter; `prior_sigma_floor_m` raises the
+        priors' covariance eigenvalues to at least that σ (an over-confident estimator otherwise pins
+        the cameras to its own correlated errors). `function_tolerance` is Ceres' own default: with
+        COLMAP's 0 the robust BA ran into the iteration cap (measured on the sample: 101 iterations
+        and 13.8 s CPU against 39 and 5.9 s, the same camera centres to 0.1 mm)."""
         with pycolmap.Database.open(Path(db_path)) as db:
-            priors = db.read_all_pose_priors()
+            priors = [_floored(p, prior_sigma_floor_m) for p in db.read_all_pose_priors()]
         opts = pycolmap.BundleAdjustmentOptions()
         opts.refine_principal_point = False
         opts.refine_focal_length = True
         opts.refine_extra_params = True
         opts.print_summary = False
+        opts.ceres.loss_function_type = _loss(reprojection_loss)
+        opts.ceres.loss_function_scale = float(reprojection_loss_scale_px)
         opts.ceres.solver_options.num_threads = _threads(num_threads)
+        opts.ceres.solver_options.max_num_iterations = int(max_num_iterations)
+        opts.ceres.solver_options.function_tolerance = float(function_tolerance)
         config = pycolmap.BundleAdjustmentConfig()
         for image_id in self._rec.reg_image_ids():
             config.add_image(image_id)
@@ -408,10 +513,49 @@ class SparseModel:
             prior_opts.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
         adjuster = pycolmap.create_pose_prior_bundle_adjuster(opts, prior_opts, config, priors, self._rec)
         summary = adjuster.solve()
+        self._rec.update_point_3d_errors()
         return {
             "termination": str(summary.termination_type).split(".")[-1],
             "usable": bool(summary.is_solution_usable()),
         }
+
+    def triangulate(
+        self, db_path: Path, image_dir: Path, scratch_dir: Path, opts: TriangulationOptions
+    ) -> None:
+        """Re-triangulate all points from the database's verified matches with the current poses held
+        fixed (COLMAP's point triangulator: triangulation, track completion and merging, point-only
+        bundle adjustment, filtering). Replaces this model's points."""
+        scratch_dir = Path(scratch_dir)
+        shutil.rmtree(scratch_dir, ignore_errors=True)
+        scratch_dir.mkdir(parents=True)
+        po = pycolmap.IncrementalPipelineOptions()
+        po.num_threads = _threads(opts.num_threads)
+        po.random_seed = opts.seed
+        po.triangulation.random_seed = opts.seed
+        po.min_num_matches = opts.min_num_matches
+        po.extract_colors = True
+        po.ba_global_max_refinements = 1
+        tri = po.triangulation
+        tri.create_max_angle_error = tri.continue_max_angle_error = opts.max_angle_error_deg
+        tri.merge_max_reproj_error = tri.complete_max_reproj_error = opts.max_reproj_error_px
+        po.mapper.filter_max_reproj_error = opts.max_reproj_error_px
+        po.mapper.filter_min_tri_angle = opts.min_tri_angle_deg
+        tri.min_angle = opts.min_tri_angle_deg
+        self._rec = pycolmap.triangulate_points(
+            self._rec, Path(db_path), Path(image_dir), scratch_dir, clear_points=True, options=po
+        )
+        shutil.rmtree(scratch_dir, ignore_errors=True)
+
+    def observations_per_image(self) -> dict[str, int]:
+        """Image name -> number of its keypoints that are observations of a 3-D point."""
+        return {im.name: int(im.num_points3D) for im in self._rec.images.values() if im.has_pose}
+
+    def deregister(self, names: Sequence[str]) -> None:
+        """Remove the named images' poses and observations (points left with < 2 views are deleted)."""
+        wanted = set(names)
+        for image in list(self._rec.images.values()):
+            if image.name in wanted and image.has_pose:
+                self._rec.deregister_frame(image.frame_id)
 
     def write(self, model_dir: Path, text: bool = False) -> None:
         """Binary model (cameras, images, points3D, rigs, frames .bin) into an existing directory, plus
@@ -422,6 +566,58 @@ class SparseModel:
 
     def export_ply(self, path: Path) -> None:
         self._rec.export_PLY(Path(path))
+
+
+def _loss(name: str) -> pycolmap.LossFunctionType:
+    return getattr(pycolmap.LossFunctionType, name.upper())
+
+
+def _floored(prior: pycolmap.PosePrior, sigma_floor_m: float) -> pycolmap.PosePrior:
+    if sigma_floor_m <= 0.0:
+        return prior
+    cov = np.asarray(prior.position_covariance, dtype=float)
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    return pycolmap.PosePrior(
+        corr_data_id=prior.corr_data_id,
+        position=np.asarray(prior.position, dtype=float),
+        position_covariance=(v * np.maximum(w, sigma_floor_m**2)) @ v.T,
+        coordinate_system=prior.coordinate_system,
+    )
+
+
+@dataclass(frozen=True)
+class TriangulationOptions:
+    num_threads: int = 2
+    seed: int = 0
+    min_num_matches: int = 15
+    max_angle_error_deg: float = 2.0  # COLMAP's default
+    max_reproj_error_px: float = 4.0  # COLMAP's default
+    min_tri_angle_deg: float = 1.5  # COLMAP's default
+
+
+def seed_from_poses(db_path: Path, world_from_cam: dict[str, F64]) -> SparseModel:
+    """A model with the database's cameras and images, each image registered at the given 4x4
+    `world_from_cam` (image name -> pose; images not named are left out) and no points: the start of
+    mapping from known (prior) poses. Images carry their database keypoints."""
+    rec = pycolmap.Reconstruction()
+    with pycolmap.Database.open(Path(db_path)) as db:
+        for cam in db.read_all_cameras():
+            rec.add_camera_with_trivial_rig(cam)
+        for im in db.read_all_images():
+            pose = world_from_cam.get(im.name)
+            if pose is None:
+                continue
+            r = np.asarray(pose, dtype=float)[:3, :3]
+            cam_from_world = pycolmap.Rigid3d(
+                pycolmap.Rotation3d(r.T), -r.T @ np.asarray(pose, dtype=float)[:3, 3]
+            )
+            keypoints = np.asarray(db.read_keypoints(im.image_id), dtype=float)[:, :2]
+            image = pycolmap.Image(
+                name=im.name, keypoints=keypoints, camera_id=im.camera_id, image_id=im.image_id
+            )
+            # Trivial frames share the image's id (create_database writes frames in image order).
+            rec.add_image_with_trivial_frame(image, cam_from_world)
+    return SparseModel(rec)
 
 
 def read_model(model_dir: Path) -> SparseModel:

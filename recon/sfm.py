@@ -1,15 +1,29 @@
 """SfM stage: keyframes with UWB pose priors → a metric sparse model in the site frame.
 
 Steps (each timed): a COLMAP database with the known intrinsics (or a self-calibrating camera when a
-frame has no calibration) and the camera-centre priors with their covariance; CPU SIFT; spatial
-matching on the priors in 3-D plus sequential neighbours of each agent (or exhaustive matching, the
-plain baseline); incremental mapping with prior-weighted bundle adjustment. Cartesian priors put the
-model in the site frame (z up, metres, origin at anchor A1) without any alignment. With priors off
-the model is in an arbitrary frame and scale; it can then be brought onto the priors by a robust
-similarity (the baseline's path) or left as it is and reported as not metric.
+frame has no calibration) and the camera-centre priors with their covariance; SIFT (OpenCV's, written
+into the database, or COLMAP's CPU SIFT); spatial matching on the priors in 3-D plus sequential
+neighbours of each agent (or exhaustive matching, the plain baseline); mapping, either
 
-A last prior-weighted global bundle adjustment (run to convergence) follows the mapper, whose own
-final adjustment was found to stop short of the prior-weighted optimum in the gauge directions.
+- "prior_poses" (default): every frame starts at its UWB pose; points are triangulated from the
+  verified matches with a ray tolerance wide enough for the UWB attitude error, then robust
+  prior-weighted bundle adjustment and strict re-triangulation alternate. No incremental
+  registration: the cost is a few triangulations and BAs, and frames with weak texture cannot split
+  the model (measured on the sample with the sparser first_octave-0 features: 230/240 frames
+  registered where the incremental mapper kept 109 in its largest model). Frames with fewer than
+  `min_observations` triangulated keypoints end unregistered. It needs the intrinsics of every
+  frame; without them (self-calibration) or without priors the incremental mapper runs; or
+- "incremental": COLMAP's incremental mapper with prior-weighted BA.
+
+Cartesian priors put the model in the site frame (z up, metres, origin at anchor A1) without any
+alignment. With priors off the incremental mapper runs, the model is in an arbitrary frame and
+scale; it can then be brought onto the priors by a robust similarity (the baseline's path) or left
+as it is and reported as not metric.
+
+A last prior-weighted global bundle adjustment (run to convergence) follows the mapper, with a robust
+(Cauchy, 1 px) loss on the reprojection errors: wrong matches that survived the 4 px filters
+otherwise pull weakly constrained cameras by decimetres (measured on the sample: refined centre RMSE
+0.068 → 0.045 m, max 0.38 → 0.20 m, on the same incremental model).
 
 Frames that the kept (largest) model does not register keep their prior pose with status
 "unregistered". Everything pycolmap-specific lives in recon/colmap.py; this module handles
@@ -77,9 +91,31 @@ class SfmConfig:
     refine_intrinsics: bool = spec(False, doc="refine focal length and distortion of calibrated cameras too")
     sift_max_num_features: int = spec(8192, lo=64, hi=65536)
     sift_peak_threshold: float = spec(0.02 / 3.0, lo=1e-4, hi=0.1, doc="lower: more features on weak texture")
+    sift_extractor: Literal["colmap", "opencv"] = spec(
+        "opencv", doc="opencv: OpenCV's SIFT written into the database (about 3x less CPU, measured)"
+    )
+    sift_first_octave: int = spec(
+        -1, lo=-1, hi=1, doc="-1: upsample 2x first (COLMAP's default, small-scale features); 0: 4x less work"
+    )
     max_image_size_px: int = spec(0, lo=0, hi=20000, doc="downscale for SIFT above this size; 0: full size")
     min_num_inliers: int = spec(15, lo=5, hi=1000, doc="verified inliers for an image pair to count")
     min_model_size: int = spec(5, lo=2, hi=100000)
+    mapper: Literal["incremental", "prior_poses"] = spec(
+        "prior_poses",
+        doc="incremental: COLMAP's mapper with prior-weighted BA; prior_poses: triangulate from the UWB "
+        "poses, then alternate prior-weighted BA and re-triangulation (without priors or without "
+        "intrinsics for every frame, the incremental mapper runs)",
+    )
+    prior_pose_rounds: int = spec(1, lo=1, hi=10, doc="prior_poses: BA + re-triangulation rounds")
+    prior_pose_angle_error_deg: float = spec(
+        4.0,
+        lo=0.5,
+        hi=20.0,
+        doc="prior_poses: ray tolerance of the first triangulation (UWB attitude)",
+    )
+    min_observations: int = spec(
+        30, lo=3, hi=100000, doc="prior_poses: a frame with fewer triangulated keypoints is unregistered"
+    )
     multiple_models: bool = spec(True, doc="let the mapper start new models; the largest is kept")
     ba_global_ratio: float = spec(
         1.5,
@@ -92,6 +128,14 @@ class SfmConfig:
     prior_gate_sigma: float = spec(8.0, lo=1.0, hi=1000.0, doc="... this many prior σ from the UWB: rejected")
     final_prior_ba: bool = spec(
         True, doc="a last prior-weighted global BA to convergence (the mapper stops short of it)"
+    )
+    reprojection_loss: Literal["trivial", "cauchy", "soft_l1", "huber"] = spec(
+        "cauchy", doc="loss on the reprojection errors of the final (and prior_poses) BA: wrong matches"
+    )
+    reprojection_loss_scale_px: float = spec(1.0, lo=0.01, hi=100.0)
+    ba_max_num_iterations: int = spec(100, lo=1, hi=10000, doc="final (and prior_poses) BA iteration cap")
+    ba_function_tolerance: float = spec(
+        1e-6, lo=0.0, hi=0.1, doc="relative cost change that ends those BAs (Ceres' default; COLMAP: 0)"
     )
     align_without_priors: bool = spec(
         False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
@@ -251,6 +295,61 @@ def _agrees_with_prior(f: FrameRecord, world_from_cam: np.ndarray, cfg: SfmConfi
     return float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3] - f.centre_prior_m)) <= gate
 
 
+def _prior_ba(model: colmap.SparseModel, db_path: Path, cfg: SfmConfig) -> dict[str, Any]:
+    return model.refine_with_priors(
+        db_path,
+        cfg.robust_prior_loss,
+        cfg.refine_intrinsics,
+        cfg.num_threads,
+        reprojection_loss=cfg.reprojection_loss,
+        reprojection_loss_scale_px=cfg.reprojection_loss_scale_px,
+        max_num_iterations=cfg.ba_max_num_iterations,
+        function_tolerance=cfg.ba_function_tolerance,
+    )
+
+
+def _map_from_prior_poses(
+    frames: Sequence[FrameRecord],
+    names: Sequence[str],
+    db_path: Path,
+    image_dir: Path,
+    work_dir: Path,
+    cfg: SfmConfig,
+    timings: dict[str, float],
+) -> colmap.SparseModel:
+    """Mapping without incremental registration: every frame starts at its UWB pose, points are
+    triangulated from the verified matches with a ray tolerance wide enough for the UWB attitude
+    error, then prior-weighted (robust) BA and strict re-triangulation alternate. The final BA of
+    run_sfm follows. Frames the matches do not reach end with no observations (unregistered there)."""
+    model = colmap.seed_from_poses(db_path, {n: f.world_from_cam_prior for f, n in zip(frames, names)})
+    focal_px = [float(f.K[0, 0]) for f in frames if f.K is not None]
+    loose_deg = cfg.prior_pose_angle_error_deg
+    loose = colmap.TriangulationOptions(
+        num_threads=cfg.num_threads,
+        seed=cfg.seed,
+        min_num_matches=cfg.min_num_inliers,
+        max_angle_error_deg=loose_deg,
+        max_reproj_error_px=max(4.0, float(np.median(focal_px)) * math.tan(math.radians(loose_deg))),
+    )
+    strict = colmap.TriangulationOptions(
+        num_threads=cfg.num_threads, seed=cfg.seed, min_num_matches=cfg.min_num_inliers
+    )
+    scratch = work_dir / ".triangulator"
+    t0 = time.perf_counter()
+    model.triangulate(db_path, image_dir, scratch, loose)
+    t1 = time.perf_counter()
+    timings["mapping_triangulate"] = t1 - t0
+    timings["mapping_ba"] = 0.0
+    for _ in range(cfg.prior_pose_rounds):
+        _prior_ba(model, db_path, cfg)
+        t2 = time.perf_counter()
+        timings["mapping_ba"] += t2 - t1
+        model.triangulate(db_path, image_dir, scratch, strict)
+        t1 = time.perf_counter()
+        timings["mapping_triangulate"] += t1 - t2
+    return model
+
+
 def run_sfm(
     frames: Sequence[FrameRecord], image_dir: Path, work_dir: Path, cfg: SfmConfig, log_path: Path | None
 ) -> SfmResult:
@@ -278,16 +377,26 @@ def run_sfm(
     cam_specs, cam_index = _cameras(frames)
     images = [colmap.ImageSpec(n, ci, c, cov) for n, ci, c, cov in zip(names, cam_index, centres, covs)]
     pairing: dict[str, Any] = {"mode": cfg.pairing}
+    # Triangulating at the prior poses needs the intrinsics too: self-calibrating cameras (a focal
+    # length guessed to 20 %) go through the incremental mapper.
+    from_prior_poses = (
+        cfg.mapper == "prior_poses" and cfg.use_prior_position and all(f.K is not None for f in frames)
+    )
     with colmap.colmap_log(log_path):
         t = (t_start, c_start)
         colmap.create_database(db_path, cam_specs, images)
         t = lap("database", t)
-        colmap.extract_sift(
+        extract = colmap.extract_sift_opencv if cfg.sift_extractor == "opencv" else colmap.extract_sift
+        extract(
             db_path,
             image_dir,
             names,
             colmap.SiftOptions(
-                cfg.num_threads, cfg.sift_max_num_features, cfg.sift_peak_threshold, cfg.max_image_size_px
+                cfg.num_threads,
+                cfg.sift_max_num_features,
+                cfg.sift_peak_threshold,
+                cfg.max_image_size_px,
+                cfg.sift_first_octave,
             ),
         )
         t = lap("extract", t)
@@ -312,35 +421,44 @@ def run_sfm(
             pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
         counts = colmap.database_counts(db_path)
         pairing["verified_pairs"] = counts["verified_pairs"]
-        models = colmap.incremental_map(
-            db_path,
-            image_dir,
-            work_dir / ".mapper",
-            colmap.MapperOptions(
-                use_prior_position=cfg.use_prior_position,
-                robust_prior_loss=cfg.robust_prior_loss,
-                refine_intrinsics=cfg.refine_intrinsics,
-                num_threads=cfg.num_threads,
-                seed=cfg.seed,
-                min_num_matches=cfg.min_num_inliers,
-                min_model_size=cfg.min_model_size,
-                multiple_models=cfg.multiple_models,
-                ba_global_ratio=cfg.ba_global_ratio,
-            ),
-        )
+        if from_prior_poses:
+            sub: dict[str, float] = {}
+            models = [_map_from_prior_poses(frames, names, db_path, image_dir, work_dir, cfg, sub)]
+        else:
+            models = colmap.incremental_map(
+                db_path,
+                image_dir,
+                work_dir / ".mapper",
+                colmap.MapperOptions(
+                    use_prior_position=cfg.use_prior_position,
+                    robust_prior_loss=cfg.robust_prior_loss,
+                    refine_intrinsics=cfg.refine_intrinsics,
+                    num_threads=cfg.num_threads,
+                    seed=cfg.seed,
+                    min_num_matches=cfg.min_num_inliers,
+                    min_model_size=cfg.min_model_size,
+                    multiple_models=cfg.multiple_models,
+                    ba_global_ratio=cfg.ba_global_ratio,
+                ),
+            )
         t = lap("mapping", t)
+        if from_prior_poses:
+            timings.update(sub)  # wall time of the mapping's parts (inside "mapping")
         georeg: Georegistration = "none"
         alignment: dict[str, Any] | None = None
         final_ba: dict[str, Any] | None = None
+        few_observations = 0
         model = models[0] if models else None
         if model is not None:
             if cfg.use_prior_position:
                 georeg = "pose_priors"
                 if cfg.final_prior_ba:
-                    final_ba = model.refine_with_priors(
-                        db_path, cfg.robust_prior_loss, cfg.refine_intrinsics, cfg.num_threads
-                    )
+                    final_ba = _prior_ba(model, db_path, cfg)
                     t = lap("final_ba", t)
+                if from_prior_poses:
+                    weak = [n for n, k in model.observations_per_image().items() if k < cfg.min_observations]
+                    model.deregister(weak)
+                    few_observations = len(weak)
             elif cfg.align_without_priors:
                 posed = model.world_from_cam()
                 reg = [i for i, n in enumerate(names) if n in posed]
@@ -386,6 +504,8 @@ def run_sfm(
         "registered": len(posed) - disagree,
         "unregistered": len(frames) - len(posed) + disagree,
         "rejected_prior_disagreement": disagree,
+        "unregistered_few_observations": few_observations,
+        "mapper": "prior_poses" if from_prior_poses else "incremental",
         "georegistration": georeg,
         "metric": georeg != "none",
         "alignment": alignment,

@@ -19,6 +19,7 @@ from recon.frames import (
     frames_to_csv,
     read_frames_csv,
     read_frames_json,
+    rotation_difference_deg,
     write_frames_csv,
     write_frames_json,
 )
@@ -143,6 +144,38 @@ def test_self_calibration_without_intrinsics(scene) -> None:
     assert pose_errors(res.frames, truth, "refined").centre_median_m < 0.3
 
 
+def test_mapping_from_prior_poses_without_incremental_registration(scene) -> None:
+    """The prior_poses mapper (triangulate at the UWB poses, then prior BA and re-triangulation)
+    registers the textured frames in the site frame, beats the priors, and leaves the featureless
+    frame unregistered (no observations) with its prior pose."""
+    root, ds, frames, truth = scene
+    subset = [*ds.frames[:16], frames[-1]]
+    cfg = SfmConfig(**FAST, mapper="prior_poses", sift_first_octave=0)
+    res = run_sfm(subset, ds.image_dir, root / "run_prior_poses", cfg, root / "colmap.log")
+    assert res.georegistration == "pose_priors" and res.stats["models"][0]["registered"] >= 15
+    white = next(f for f in res.frames if f.frame_id == "agent2/white")
+    assert white.status == "unregistered" and white.world_from_cam_refined is None
+    assert res.stats["unregistered_few_observations"] >= 1
+    registered = [f.frame_id for f in res.frames if f.status == "registered"]
+    assert len(registered) >= 15
+    ref = pose_errors(res.frames, truth, "refined")
+    pri = pose_errors(res.frames, truth, "prior", frame_ids=registered)
+    assert ref.centre_rmse_m <= 0.5 * pri.centre_rmse_m
+    assert ref.rotation_median_deg < pri.rotation_median_deg
+    # The absolute rotation is only as good as the 0.3 m priors on a short arc make the gauge; the
+    # relative rotations between frames (gauge-free) are the mapper's own work, and precise.
+    by_id = {f.frame_id: f for f in res.frames if f.status == "registered"}
+    rel = [
+        rotation_difference_deg(
+            np.linalg.inv(truth[a]) @ truth[b],
+            np.linalg.inv(by_id[a].world_from_cam_refined) @ by_id[b].world_from_cam_refined,
+        )
+        for a, b in zip(registered, registered[1:])
+    ]
+    assert np.median(rel) < 0.1 and max(rel) < 0.5
+    assert res.stats["mean_reprojection_error_px"] < 1.0
+
+
 def test_missing_image_is_an_input_error(scene, tmp_path: Path) -> None:
     _, ds, frames, _ = scene
     bad = frames[0].replace(frame_id="agent1/ghost", image_path="agent1/ghost.png")
@@ -182,12 +215,42 @@ def test_opencv_to_colmap_camera_seam() -> None:
     np.testing.assert_allclose(colmap.opencv_K_from_camera(cam), K)
 
 
+def test_opencv_sift_writes_colmap_conventions(tmp_path: Path) -> None:
+    """OpenCV's SIFT in the database: blob keypoints at the same place, scale and descriptor norm as
+    COLMAP's own SIFT finds them (pixel centres at +0.5, RootSIFT bytes of L2 norm 512)."""
+    yy, xx = np.mgrid[0:120, 0:160].astype(float)
+    img = np.full((120, 160), 40.0)
+    centres = [(40.3, 50.7), (110.6, 70.2), (80.0, 30.5)]
+    for u, v in centres:
+        img += 180.0 * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 3.0**2))
+    cv2.imwrite(str(tmp_path / "a.png"), np.clip(img, 0, 255).astype(np.uint8))
+    K = np.array([[100.0, 0, 79.5], [0, 100, 59.5], [0, 0, 1]])
+    cam = colmap.camera_from_opencv(K, np.zeros(4), 160, 120)
+    found = {}
+    for name, extract in (("opencv", colmap.extract_sift_opencv), ("colmap", colmap.extract_sift)):
+        db = tmp_path / f"{name}.db"
+        colmap.create_database(db, [cam], [colmap.ImageSpec("a.png", 0)])
+        extract(db, tmp_path, ["a.png"], colmap.SiftOptions(num_threads=1))
+        kp, desc = colmap.read_features(db, "a.png")
+        assert desc.dtype == np.uint8 and desc.shape == (len(kp), 128)
+        np.testing.assert_allclose(np.linalg.norm(desc.astype(float), axis=1), 512.0, rtol=0.01)
+        rows = []
+        for u, v in centres:
+            j = int(np.argmin(np.hypot(kp[:, 0] - (u + 0.5), kp[:, 1] - (v + 0.5))))
+            rows.append([kp[j, 0], kp[j, 1], np.hypot(kp[j, 2], kp[j, 3])])
+        found[name] = np.array(rows)
+    np.testing.assert_allclose(found["colmap"][:, :2], np.array(centres) + 0.5, atol=0.05)
+    np.testing.assert_allclose(found["opencv"], found["colmap"], atol=0.05)
+
+
 def test_sfm_config_ranges() -> None:
     assert from_dict({"pairing": "exhaustive"}, SfmConfig).pairing == "exhaustive"
     with pytest.raises(ConfigError, match="pairing"):
         from_dict({"pairing": "vocab"}, SfmConfig)
     with pytest.raises(ConfigError, match="prior_sigma_m"):
         from_dict({"prior_sigma_m": 0.0}, SfmConfig)
+    with pytest.raises(ConfigError, match="reprojection_loss"):
+        from_dict({"reprojection_loss": "tukey"}, SfmConfig)
 
 
 def test_frames_table_round_trip(tmp_path: Path, scene, prior_run) -> None:
