@@ -36,16 +36,19 @@ def _write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+WindOpt = Annotated[str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")]
+SeedOpt = Annotated[int | None, typer.Option(help="random seed override")]
+PlotsOpt = Annotated[bool, typer.Option(help="write PNG plots")]
+
+
 @app.command()
 @user_errors
 def fly(
     config: Annotated[Path, typer.Argument(help="mission TOML, e.g. configs/tower.toml")],
     out: Annotated[Path, typer.Option("-o", "--out", help="output directory")],
-    wind: Annotated[
-        str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="random seed override")] = None,
-    plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
+    wind: WindOpt = None,
+    seed: SeedOpt = None,
+    plots: PlotsOpt = True,
 ) -> None:
     """Fly a whole mission in closed loop; write OUT/mission.mcap (the flight log), metrics.json and plots."""
     from flightsim.mission import load_mission
@@ -61,11 +64,9 @@ def revisit(
     config: Annotated[Path, typer.Argument(help="mission TOML of the site, e.g. configs/tower.toml")],
     waypoints: Annotated[Path, typer.Argument(help="revisit waypoints exported by review (JSON)")],
     out: Annotated[Path, typer.Option("-o", "--out", help="output directory")],
-    wind: Annotated[
-        str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")
-    ] = None,
-    seed: Annotated[int | None, typer.Option(help="random seed override")] = None,
-    plots: Annotated[bool, typer.Option(help="write PNG plots")] = True,
+    wind: WindOpt = None,
+    seed: SeedOpt = None,
+    plots: PlotsOpt = True,
 ) -> None:
     """Fly one agent from take-off through the revisit waypoints (hovering hold_s at each, camera on the
     defect) and land; write OUT/mission.mcap (same log contract as `fly`), metrics.json with a report per
