@@ -56,6 +56,19 @@ def _pixel_ray(eye, target, fov_rad, x_px, y_px, w_px, h_px) -> tuple[np.ndarray
     return np.asarray(eye, float), d / np.linalg.norm(d)
 
 
+def _click_until(page, x: float, y: float, done, what: str, tries: int = 3) -> None:  # noqa: ANN001
+    """A real click, repeated (up to `tries`) while nothing arrives: under load, software WebGL can still be
+    drawing the first frames when the first click lands, and the client drops it. Same pixel each time."""
+    for k in range(tries):
+        page.mouse.click(x, y)
+        try:
+            _wait(done, 15.0, what)
+            return
+        except AssertionError:
+            if k == tries - 1:
+                raise
+
+
 def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> None:
     playwright = pytest.importorskip("playwright.sync_api")
     from tests.test_review_app import BOX_CENTRE, BOX_EXTENTS, H, W, make_run
@@ -111,8 +124,10 @@ def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> No
                 s = (24.0 - ray_o[1]) / ray_d[1]
                 expected = ray_o + s * ray_d
                 assert 39.0 < expected[0] < 43.0 and 0.0 < expected[2] < 10.0  # the click is on the face
-                page.mouse.click(box["x"] + x_px, box["y"] + y_px)
-                _wait(lambda: session.defects.pending is not None, 20.0, "the pick from the click")
+                _click_until(
+                    page, box["x"] + x_px, box["y"] + y_px, lambda: session.defects.pending is not None,
+                    "the pick from the click",
+                )  # fmt: skip
                 np.testing.assert_allclose(session.last_click[0], eye_site, atol=0.01)  # the view was used
                 np.testing.assert_allclose(session.defects.pending.position_m, expected, atol=0.05)
 
@@ -166,8 +181,10 @@ def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> No
                 rgb = np.asarray(Image.open(io.BytesIO(patch)).convert("RGB"), float)[1, 1]
                 u_seen, v_seen = rgb[0] / 255.0 * (W - 1), rgb[1] / 255.0 * (H - 1)
                 session.defects.clear()
-                page.mouse.click(box["x"] + x2, box["y"] + y2)
-                _wait(lambda: session.defects.pending is not None, 20.0, "the pixel pick")
+                _click_until(
+                    page, box["x"] + x2, box["y"] + y2, lambda: session.defects.pending is not None,
+                    "the pixel pick",
+                )  # fmt: skip
                 src = session.defects.pending_source
                 assert src[0] == frame.frame_id
                 assert abs(src[1] - u_seen) < 1.5 and abs(src[2] - v_seen) < 1.5, (src, u_seen, v_seen)
