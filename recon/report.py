@@ -146,6 +146,7 @@ def build_report(
         "mean_track_length": sfm.get("mean_track_length"),
         "refined_minus_uwb": {"position_m": _stats(d_pos), "rotation_deg": _stats(d_rot)},
         "truth": truth,
+        "dense": _dense_summary(stage_reports.get("dense", {})),
         "timings_s": timings,
         "sfm_timings_s": sfm.get("timings_s", {}),
         # Peak resident memory of this process (the stages that ran in it; COLMAP runs in-process).
@@ -165,6 +166,15 @@ def build_report(
     return report
 
 
+def _dense_summary(dense: Mapping[str, Any]) -> dict[str, Any] | None:
+    """What the dense stage made (None when it did not run or was disabled)."""
+    if not dense or not dense.get("enabled", False):
+        return None
+    keep = ("backend", "views", "depth_maps", "fused_points", "mesh_faces", "web_faces")
+    keep += ("seconds_per_depth_map",)
+    return {k: dense.get(k) for k in keep}
+
+
 def _outputs(layout: RunLayout) -> dict[str, str | None]:
     def rel(p: Path) -> str | None:
         return str(p.relative_to(layout.root)) if p.exists() else None
@@ -174,6 +184,9 @@ def _outputs(layout: RunLayout) -> dict[str, str | None]:
         "frames_json": rel(layout.frames_json),
         "model_dir": rel(layout.model_dir),
         "points_ply": rel(layout.points_ply),
+        "fused_ply": rel(layout.fused_ply),
+        "mesh_ply": rel(layout.mesh_ply),
+        "web_mesh": rel(layout.web_mesh),
         "images_dir": rel(layout.images_dir),
         "colmap_log": rel(layout.colmap_log),
     }
@@ -353,6 +366,18 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
                 _f(e["rotation_max_deg"], "°", digits=2),
             )  # fmt: skip
         parts.append(tt)
+    dn = report.get("dense")
+    if dn:
+        maps = dn.get("depth_maps") or {}
+        per_map = _f((dn.get("seconds_per_depth_map") or {}).get("median"), " s", digits=2)
+        n_maps = maps.get("written", 0) + maps.get("resumed", 0)
+        line = (
+            f"dense ({dn.get('backend')}): {n_maps} depth maps of {dn.get('views', 0)} views "
+            f"({per_map} each), "
+            f"{dn.get('fused_points', 0)} fused points, mesh {dn.get('mesh_faces', 0)} faces "
+            f"(web copy {dn.get('web_faces', 0)})"
+        )
+        parts.append(Text(line + ("; `recon eval` scores it against the truth" if tr else "")))
     tim = report.get("timings_s", {})
     if tim:
         line = "time: " + ", ".join(f"{k} {_f(v, ' s', digits=1)}" for k, v in tim.items())
