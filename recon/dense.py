@@ -33,6 +33,7 @@ would copy mid-state), so a script calling `run_dense` with num_workers > 1 need
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import multiprocessing
@@ -74,6 +75,13 @@ class DenseConfig:
     depth: DepthConfig = spec(default_factory=DepthConfig, doc="SGBM, pair combination, consistency filter")
     cuda_max_image_size: int = spec(-1, lo=-1, hi=100000, doc="PatchMatch image size cap, px (-1: full)")
     cuda_window_radius: int = spec(5, lo=1, hi=32, doc="PatchMatch window radius, px (COLMAP default 5)")
+    roi_margin_m: float = spec(
+        10.0,
+        lo=0.0,
+        hi=10000.0,
+        doc="fuse only inside the registered cameras' box grown by this (0: everything); "
+        "without it far terrain sets Poisson's octree and the structure comes out at 0.7 m cells",
+    )
     fusion: FusionConfig = spec(default_factory=FusionConfig, doc="COLMAP stereo_fusion")
     mesh: MeshConfig = spec(default_factory=MeshConfig, doc="Poisson mesh, cleaning, web copy")
 
@@ -414,9 +422,15 @@ def run_dense(
         timings["total"] = time.perf_counter() - t_all
         return report, warnings
 
+    fusion_cfg = cfg.fusion
+    if fusion_cfg.bounding_box_m is None and cfg.roi_margin_m > 0:
+        centres = np.array([f.world_from_cam[:3, 3] for f in frames if image_name(f) in registered])
+        lo, hi = centres.min(axis=0) - cfg.roi_margin_m, centres.max(axis=0) + cfg.roi_margin_m
+        fusion_cfg = dataclasses.replace(fusion_cfg, bounding_box_m=(*lo.tolist(), *hi.tolist()))
+    report["fusion_box_m"] = fusion_cfg.bounding_box_m
     try:
         with colmap_log(layout.colmap_log):
-            fres = fuse(ws, layout.fused_ply, cfg.fusion)
+            fres = fuse(ws, layout.fused_ply, fusion_cfg)
     except InputFileError as exc:
         warnings.append(f"dense: fusion impossible: {exc}")
         timings["total"] = time.perf_counter() - t_all
