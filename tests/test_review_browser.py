@@ -33,6 +33,7 @@ SOFTWARE_GL = [
     "--ignore-gpu-blocklist",
 ]
 VIEW_W, VIEW_H = 640, 480
+TWO_FRAMES = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
 
 
 def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001 - a predicate
@@ -56,10 +57,13 @@ def _pixel_ray(eye, target, fov_rad, x_px, y_px, w_px, h_px) -> tuple[np.ndarray
     return np.asarray(eye, float), d / np.linalg.norm(d)
 
 
-def _click_until(page, x: float, y: float, done, what: str, tries: int = 3) -> None:  # noqa: ANN001
+def _click_until(page, x: float, y: float, done, what: str, prepare=None, tries: int = 3) -> None:  # noqa: ANN001
     """A real click, repeated (up to `tries`) while nothing arrives: under load, software WebGL can still be
-    drawing the first frames when the first click lands, and the client drops it. Same pixel each time."""
+    drawing the first frames when the first click lands, and the client can move its camera after the test set
+    it. Before each retry `prepare()` puts the view back; the same pixel is clicked each time."""
     for k in range(tries):
+        if k and prepare is not None:
+            prepare()
         page.mouse.click(x, y)
         try:
             _wait(done, 15.0, what)
@@ -95,18 +99,23 @@ def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> No
                 cam = session.client.camera
                 reports: list[tuple[np.ndarray, np.ndarray]] = []
                 cam.on_update(lambda c: reports.append((np.array(c.position), np.array(c.wxyz))))
-                with session.client.atomic():
-                    cam.up_direction = (0.0, 0.0, 1.0)
-                    cam.position = tuple(o.to_scene(eye_site))
-                    cam.look_at = tuple(o.to_scene(target_site))
-                    cam.fov = fov
-                # The browser reports its camera back once it has applied the new view.
-                _wait(
-                    lambda: any(np.allclose(p, o.to_scene(eye_site), atol=1e-3) for p, _ in reports),
-                    30.0,
-                    "the browser to report the known view",
-                )
-                page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+
+                def known_view() -> None:
+                    n0 = len(reports)
+                    with session.client.atomic():
+                        cam.up_direction = (0.0, 0.0, 1.0)
+                        cam.position = tuple(o.to_scene(eye_site))
+                        cam.look_at = tuple(o.to_scene(target_site))
+                        cam.fov = fov
+                    # The browser reports its camera back once it has applied the new view.
+                    _wait(
+                        lambda: any(np.allclose(p, o.to_scene(eye_site), atol=1e-3) for p, _ in reports[n0:]),
+                        30.0,
+                        "the browser to report the known view",
+                    )
+                    page.evaluate(TWO_FRAMES)
+
+                known_view()
 
                 box = canvas.bounding_box()
                 shot = np.asarray(
@@ -126,7 +135,7 @@ def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> No
                 assert 39.0 < expected[0] < 43.0 and 0.0 < expected[2] < 10.0  # the click is on the face
                 _click_until(
                     page, box["x"] + x_px, box["y"] + y_px, lambda: session.defects.pending is not None,
-                    "the pick from the click",
+                    "the pick from the click", prepare=known_view,
                 )  # fmt: skip
                 np.testing.assert_allclose(session.last_click[0], eye_site, atol=0.01)  # the view was used
                 np.testing.assert_allclose(session.defects.pending.position_m, expected, atol=0.05)
@@ -173,7 +182,7 @@ def test_click_on_the_model_in_chromium_creates_the_defect(tmp_path: Path) -> No
                     30.0,
                     "the over-the-shoulder view",
                 )
-                page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+                page.evaluate(TWO_FRAMES)
                 x2, y2 = round(0.2 * box["width"]), round(0.62 * box["height"])
                 patch = page.screenshot(
                     clip={"x": box["x"] + x2 - 1, "y": box["y"] + y2 - 1, "width": 3, "height": 3}
