@@ -335,9 +335,13 @@ def _record_reference(a: AgentRun, ref: _ShiftedReference | None) -> None:
     yaw = np.full(len(ts), np.nan)
     phase = np.full(len(ts), "ground", dtype=object)
     if flying.any():
-        many = ref.sample_many(ts[flying])
-        pos[flying] = many.position_m
-        yaw[flying] = many.yaw_rad
+        if hasattr(ref, "sample_many"):
+            many = ref.sample_many(ts[flying])
+            pos[flying], yaw[flying] = many.position_m, many.yaw_rad
+        else:  # the Reference protocol promises only sample(t)
+            points = [ref.sample(float(t)) for t in ts[flying]]
+            pos[flying] = [p.position_m for p in points]
+            yaw[flying] = [p.yaw_rad for p in points]
         phase[flying] = a.plan.label_at(ts[flying] - a.t_start)
     tr.reference = list(pos)
     tr.yaw_reference = yaw.tolist()
