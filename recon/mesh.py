@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from recon.frames import atomic_write_bytes
+from recon.frames import UMASK, atomic_write_bytes
 
 __all__ = ["FusionConfig", "MeshConfig", "FusionResult", "MeshResult", "fuse", "build_mesh"]
 
@@ -167,6 +167,7 @@ def fuse(workspace: Path, out_ply: Path, cfg: FusionConfig) -> FusionResult:
     names = _check_workspace(workspace)
     out_ply.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out_ply.name}.", suffix=".tmp.ply", dir=out_ply.parent)
+    os.fchmod(fd, 0o666 & ~UMASK)  # mkstemp's 0600 would make the shared artifact private
     os.close(fd)
     tmp = Path(tmp_name)
     vis = Path(f"{tmp}.vis")  # stereo_fusion writes point->image visibility beside the PLY; not used here
@@ -475,6 +476,7 @@ def _write_mesh_ply(o3d: Any, mesh: Any, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     # Open3D picks the writer from the extension, so the temporary name must end in .ply.
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.ply", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~UMASK)
     os.close(fd)
     try:
         if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False):
