@@ -36,6 +36,17 @@ def _write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _write_outputs(result, metrics: dict, out: Path, plots: bool) -> None:  # noqa: ANN001 - SimulationResult
+    """metrics.json (atomic), the plots, and the terminal summary: the same for `fly` and `revisit`."""
+    _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+    if plots:
+        from flightsim.plots import plot_errors, plot_paths
+
+        plot_paths(result, out / "paths.png")
+        plot_errors(result, out / "errors.png")
+    _print_summary(metrics)
+
+
 WindOpt = Annotated[str | None, typer.Option(help="wind preset override (calm, light, moderate, gusty)")]
 SeedOpt = Annotated[int | None, typer.Option(help="random seed override")]
 PlotsOpt = Annotated[bool, typer.Option(help="write PNG plots")]
@@ -97,13 +108,7 @@ def _revisit(cfg: Any, waypoints: Path, out: Path, plots: bool) -> None:
     }
     metrics["revisit"] = {"waypoints_file": str(waypoints), "waypoints": flight.waypoints}
     metrics["defect_views"] = flight.defect_views
-    _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
-    if plots:
-        from flightsim.plots import plot_errors, plot_paths
-
-        plot_paths(result, out / "paths.png")
-        plot_errors(result, out / "errors.png")
-    _print_summary(metrics)
+    _write_outputs(result, metrics, out, plots)
     from rich.table import Table
 
     table = Table(title=f"revisit of {waypoints.name}")
@@ -184,13 +189,7 @@ def _fly(cfg: Any, out: Path, plots: bool) -> None:
         }
         metrics["coverage"] = flight.coverage
         metrics["defect_views"] = flight.defect_views
-    _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
-    if plots:
-        from flightsim.plots import plot_errors, plot_paths
-
-        plot_paths(result, out / "paths.png")
-        plot_errors(result, out / "errors.png")
-    _print_summary(metrics)
+    _write_outputs(result, metrics, out, plots)
     if cfg.log.enabled:
         cov = metrics["coverage"]
         seen = sum(v >= 2 for v in flight.defect_views.values())
