@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, Rotation, rot_z
+from aerial_common.solids import inside_parts
 from flightsim.camera import Camera
 from flightsim.planner import (
     AgentPlan,
@@ -209,21 +210,8 @@ def _vec3(v: Any, what: str, fail: Any) -> tuple[float, float, float]:  # noqa: 
 
 # ------------------------------------------------------------------------------------------- geometry
 def inside_structure(structure: Structure, point_m: Sequence[float]) -> bool:
-    """Whether a point lies inside the structure. The turbine is several overlapping closed parts, so ray
-    parity alone (open3d occupancy) can call a point in an overlap outside: a back face met first along
-    any of five directions also means inside (the parts' normals point outwards)."""
-    import open3d as o3d
-
-    scene = structure.raycasting_scene
-    p = np.asarray(point_m, dtype=np.float32)[None, :]
-    if bool(scene.compute_occupancy(o3d.core.Tensor(p), nsamples=5).numpy()[0]):
-        return True
-    dirs = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], dtype=np.float32)
-    rays = np.hstack([np.repeat(p, len(dirs), axis=0), dirs])
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
-    hit = np.isfinite(ans["t_hit"].numpy())
-    facing = np.einsum("ij,ij->i", ans["primitive_normals"].numpy(), dirs) > 0.0
-    return bool(np.any(hit & facing))
+    """Whether a point lies inside the structure (several overlapping closed parts: aerial_common.solids)."""
+    return inside_parts(structure.raycasting_scene, point_m)
 
 
 class _Router:

@@ -33,6 +33,7 @@ from scipy.spatial.distance import cdist
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
+from aerial_common.solids import inside_parts
 
 F64 = NDArray[np.float64]
 StandoffSource = Literal["given", "observations", "default"]
@@ -172,16 +173,7 @@ class StructureModel:
         return float(ans["t_hit"].numpy()[0]), ans["primitive_normals"].numpy()[0].astype(float)
 
     def inside(self, point_m: ArrayLike) -> bool:
-        p = np.asarray(point_m, dtype=float)
-        occ = self._scene.compute_occupancy(self._t(p[None, :]), nsamples=5).numpy()
-        if bool(occ[0]):
-            return True
-        # Back-face test along a few fixed directions: any back face first -> inside a part.
-        for d in ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0)):
-            t, n = self.first_hit(p, d)
-            if math.isfinite(t) and float(np.dot(n, d)) > 0.0:
-                return True
-        return False
+        return inside_parts(self._scene, point_m)
 
     def sees(self, from_m: ArrayLike, target_m: ArrayLike, tolerance_m: float) -> bool:
         """The straight line from `from_m` reaches `target_m` (a point on the surface) unblocked, meeting the
