@@ -24,11 +24,8 @@ Frames: site frame (z up, m); camera OpenCV; K in the OpenCV pixel-centre conven
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import os
-import re
 import shutil
 from collections import defaultdict
 from collections.abc import Callable, Sequence
@@ -36,19 +33,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
-from PIL import Image, UnidentifiedImageError
-from scipy.spatial.transform import Rotation, Slerp
 
 from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from aerial_common.frames import RigidTransform, body_from_cam, skew
+from aerial_common.frames import RigidTransform, body_from_cam
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
+from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
+from recon.sources import AgentSource, plan_sources, static_topics, topic_list
+from recon.stored_images import StoredImage, store_image
 from recon.trajectories import AgentTrajectory, trajectories_doc
 
 F64 = NDArray[np.float64]
@@ -81,356 +78,6 @@ class IngestConfig:
     def validate(self) -> None:
         if len(self.default_camera_translation_m) != 3:
             raise ValueError("default_camera_translation_m needs 3 values (x, y, z in the body frame, m)")
-
-
-# --------------------------------------------------------------------------- planning (index only)
-
-
-@dataclass(frozen=True)
-class AgentSource:
-    """What ingest reads for one camera (one agent) of one log."""
-
-    agent: str
-    log: Path
-    namespace: str | None  # the shared topic prefix ("agent1" of "/agent1/..."), if any
-    image_topic: str
-    n_images: int
-    calibration_topic: str | None
-    pose_topic: str | None
-    pose_schema: str | None
-    truth_topic: str | None  # simulated logs only
-    path_topic: str | None = None  # the planned path (PosesInFrame / nav_msgs/Path), for review
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: str(v) if isinstance(v, Path) else v for k, v in self.__dict__.items()}
-
-
-def _namespace(topic: str) -> str | None:
-    parts = topic.split("/")
-    if len(parts) >= 3 and parts[0] == "" and lc.AGENT_NAME_RE.match(parts[1]):
-        if parts[1] not in ("site", "truth", "tf_static"):
-            return parts[1]
-    return None
-
-
-def _common_prefix(a: str, b: str) -> int:
-    return len(os.path.commonprefix([a, b]))
-
-
-def _is_truth(topic: str) -> bool:
-    return topic.startswith(lc.TRUTH_PREFIX)
-
-
-def _recording_agents(index: mr.LogIndex) -> list[str]:
-    try:
-        agents = json.loads(index.metadata.get(lc.METADATA_RECORDING, {}).get("agents", "[]"))
-    except ValueError:
-        return []
-    return [a for a in agents if isinstance(a, str) and lc.AGENT_NAME_RE.match(a)]
-
-
-def _agent_from_file(path: Path) -> str:
-    name = re.sub(r"[^a-z0-9_]+", "_", path.stem.lower()).strip("_") or "agent"
-    if not name[0].isalpha():
-        name = "a_" + name
-    return name[:32]
-
-
-def _topic_list(index: mr.LogIndex) -> str:
-    return ", ".join(f"{c.topic} ({c.schema_name or 'no schema'})" for c in index.channels.values()) or "none"
-
-
-def _pick(
-    image_topic: str,
-    candidates: list[mr.ChannelInfo],
-    single_camera: bool,
-    rank: Callable[[mr.ChannelInfo], int],
-) -> mr.ChannelInfo | None:
-    """The candidate for `image_topic`: same namespace, or any when the log has one camera; best rank,
-    then the longest shared topic prefix, then the most messages."""
-    ns = _namespace(image_topic)
-    same = [c for c in candidates if ns is not None and _namespace(c.topic) == ns]
-    pool = same or (candidates if single_camera else [])
-    if not pool:
-        return None
-
-    def key(c: mr.ChannelInfo) -> tuple:
-        # A stream (tens of messages or more) before one-off messages such as RViz's /initialpose.
-        return (c.count < few, rank(c), -_common_prefix(image_topic, c.topic), -c.count, c.topic)
-
-    few = min(10, max(2, max(c.count for c in pool) // 10))
-    return min(pool, key=key)
-
-
-def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
-    """The cameras of one log and, for each, its calibration, pose and truth topics (index only)."""
-    path = index.path
-    kinds = (mr.KIND_IMAGE, mr.KIND_RAW_IMAGE)
-    if cfg.image_topics:
-        images = [index.channels[t] for t in cfg.image_topics if t in index.channels]
-        bad = [c.topic for c in images if c.kind not in kinds]
-        if bad:
-            raise InputFileError(
-                f"{path}: topic {bad[0]} carries {index.channels[bad[0]].schema_name}, not images"
-            )
-    else:
-        images = [c for c in index.channels.values() if c.kind in kinds and not _is_truth(c.topic)]
-    images = [c for c in images if c.count > 0]
-    if not images:
-        wanted = f" named {', '.join(cfg.image_topics)}" if cfg.image_topics else ""
-        raise InputFileError(f"{path}: no image topic{wanted} with messages; topics: {_topic_list(index)}")
-    single = len(images) == 1
-
-    if cfg.pose_topics:
-        poses = [index.channels[t] for t in cfg.pose_topics if t in index.channels]
-        bad = [c for c in poses if c.kind not in (mr.KIND_POSE, mr.KIND_TRANSFORM)]
-        if bad:
-            raise InputFileError(f"{path}: topic {bad[0].topic} carries {bad[0].schema_name}, not poses")
-    else:
-        poses = [c for c in index.of_kind(mr.KIND_POSE) if not _is_truth(c.topic)]
-        # The contract's per-agent FrameTransform (site -> body) is a pose source of last resort.
-        poses += [
-            c
-            for c in index.of_kind(mr.KIND_TRANSFORM)
-            if _namespace(c.topic) and c.topic == f"/{_namespace(c.topic)}{lc.SUFFIX_TF}"
-        ]
-    poses = [c for c in poses if c.count > 0]
-    if cfg.calibration_topics:
-        calibs = [index.channels[t] for t in cfg.calibration_topics if t in index.channels]
-    else:
-        calibs = index.of_kind(mr.KIND_CALIBRATION)
-    calibs = [c for c in calibs if c.count > 0 and c.kind == mr.KIND_CALIBRATION]
-    paths = [c for c in index.of_kind(mr.KIND_PATH) if c.count > 0 and not _is_truth(c.topic)]
-    truth_on = index.metadata.get(lc.METADATA_GROUND_TRUTH, {}).get("ground_truth") == "true"
-    recorded = _recording_agents(index)
-
-    out = []
-    for img in sorted(images, key=lambda c: c.topic):
-        ns = _namespace(img.topic)
-        pose = _pick(img.topic, poses, single, lambda c: mr.pose_rank(c.schema_name))
-        calib = _pick(img.topic, calibs, single, lambda c: 0)
-        planned = _pick(img.topic, paths, single, lambda c: 0)
-        if ns and (not single or (pose and _namespace(pose.topic) == ns) or ns in recorded):
-            agent = ns
-        elif len(recorded) == 1:
-            agent = recorded[0]
-        else:
-            agent = _agent_from_file(path)
-        truth = None
-        if truth_on:
-            t = lc.TRUTH_PREFIX + f"{ns or agent}{lc.SUFFIX_TRUTH_POSE}"
-            if t in index.channels and index.channels[t].kind == mr.KIND_POSE:
-                truth = t
-        out.append(
-            AgentSource(
-                agent=agent,
-                log=path,
-                namespace=ns,
-                image_topic=img.topic,
-                n_images=img.count,
-                calibration_topic=calib.topic if calib else None,
-                pose_topic=pose.topic if pose else None,
-                pose_schema=pose.schema_name if pose else None,
-                truth_topic=truth,
-                path_topic=planned.topic if planned else None,
-            )
-        )
-    names = [s.agent for s in out]
-    if len(set(names)) != len(names):
-        # Cameras without distinct namespaces: number them so frame ids stay unique.
-        out = [s.__class__(**{**s.__dict__, "agent": f"{s.agent}_cam{i + 1}"}) for i, s in enumerate(out)]
-    return out
-
-
-def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
-    """How many image messages ingest will read (index only; for progress bars)."""
-    return sum(s.n_images for p in paths for s in plan_sources(mr.read_index(p), cfg))
-
-
-def static_topics(index: mr.LogIndex) -> list[str]:
-    return [c.topic for c in index.of_kind(mr.KIND_TRANSFORM) if c.topic.rstrip("/").endswith("tf_static")]
-
-
-# --------------------------------------------------------------------------- poses
-
-
-@dataclass(frozen=True)
-class PoseTrack:
-    """Time-sorted `frame_from_body` poses (one frame id), with optional 6x6 covariances."""
-
-    t_ns: NDArray[np.int64]
-    position_m: F64  # (N, 3)
-    rotation: Rotation  # N rotations, frame_from_body
-    covariance: F64 | None  # (N, 6, 6) or None
-    frame_id: str
-    child_frame_id: str
-
-    @staticmethod
-    def from_messages(msgs: Sequence[mr.PoseMsg | mr.TransformMsg]) -> PoseTrack:
-        msgs = sorted(msgs, key=lambda m: m.stamp_ns)
-        t = np.array([m.stamp_ns for m in msgs], dtype=np.int64)
-        t, first = np.unique(t, return_index=True)  # a repeated stamp keeps its first pose
-        msgs = [msgs[i] for i in first]
-        pos = np.array([m.position_m if isinstance(m, mr.PoseMsg) else m.translation_m for m in msgs])
-        rot = Rotation.from_quat(np.array([m.q_xyzw for m in msgs]))
-        covs = [m.covariance if isinstance(m, mr.PoseMsg) else None for m in msgs]
-        cov = np.array(covs) if all(c is not None for c in covs) else None
-        m0 = msgs[0]
-        parent = m0.frame_id if isinstance(m0, mr.PoseMsg) else m0.parent_frame_id
-        child = m0.child_frame_id
-        return PoseTrack(t, pos.reshape(-1, 3), rot, cov, parent, child)
-
-    def sample(
-        self, t_ns: NDArray[np.int64], max_gap_s: float, max_hold_s: float = 0.0
-    ) -> tuple[NDArray[np.bool_], F64, Rotation, F64 | None]:
-        """(valid, positions, rotations, covariances) at `t_ns`. Inside a gap of at most `max_gap_s`
-        between samples the pose is interpolated; within `max_hold_s` beyond either end it is held."""
-        t0 = int(self.t_ns[0])
-        ts = (self.t_ns - t0) * 1e-9
-        q = (np.asarray(t_ns, dtype=np.int64) - t0) * 1e-9
-        n = ts.size
-        qc = np.clip(q, ts[0], ts[-1])
-        j = np.searchsorted(ts, qc, side="right")
-        i0, i1 = np.clip(j - 1, 0, n - 1), np.clip(j, 0, n - 1)
-        inside = (q >= ts[0]) & (q <= ts[-1])
-        gap_ok = (ts[i1] - ts[i0]) <= max_gap_s + 1e-12
-        held = (~inside) & (np.minimum(np.abs(q - ts[0]), np.abs(q - ts[-1])) <= max_hold_s + 1e-12)
-        valid = (inside & gap_ok) | held
-        pos = np.column_stack([np.interp(qc, ts, self.position_m[:, k]) for k in range(3)])
-        rot = Slerp(ts, self.rotation)(qc) if n > 1 else Rotation.concatenate([self.rotation] * q.size)
-        cov = None
-        if self.covariance is not None:
-            span = ts[i1] - ts[i0]
-            w = np.divide(qc - ts[i0], span, out=np.zeros_like(qc), where=span > 0)[:, None, None]
-            cov = (1.0 - w) * self.covariance[i0] + w * self.covariance[i1]
-        return valid, pos, rot, cov
-
-
-def camera_centre_covariance(cov6: F64, site_from_body_rot: F64, t_body_cam_m: F64) -> F64:
-    """3x3 covariance of the camera centre c = p + R t from the 6x6 body pose covariance (position, then
-    rotation about the site axes): δc = δp + δθ × (R t) = [I | −[R t]×] [δp; δθ]."""
-    a = np.hstack([np.eye(3), -skew(site_from_body_rot @ t_body_cam_m)])
-    c = a @ cov6 @ a.T
-    return 0.5 * (c + c.T)
-
-
-class StaticTree:
-    """/tf_static as child -> (parent, parent_from_child)."""
-
-    def __init__(self, msgs: Sequence[mr.TransformMsg]) -> None:
-        self.parent: dict[str, tuple[str, RigidTransform]] = {}
-        for m in msgs:
-            self.parent[m.child_frame_id] = (
-                m.parent_frame_id,
-                RigidTransform.from_quat_xyzw(m.q_xyzw, m.translation_m),
-            )
-
-    def chain(self, child: str, stop_at: str | None) -> tuple[str, RigidTransform] | None:
-        """(ancestor, ancestor_from_child): up to `stop_at` when it is an ancestor, else to the root.
-        None when `child` has no static parent."""
-        if child not in self.parent:
-            return None
-        frame, acc = child, RigidTransform.identity()
-        for _ in range(64):  # guards against a cycle in a malformed tree
-            if frame == stop_at or frame not in self.parent:
-                break
-            parent, t = self.parent[frame]
-            acc, frame = t @ acc, parent
-        return frame, acc
-
-
-# --------------------------------------------------------------------------- images
-
-
-@dataclass(frozen=True)
-class StoredImage:
-    stamp_ns: int
-    rel_path: str
-    width: int
-    height: int
-    frame_id: str
-
-
-def _check_encoded(data: bytes, verify: bool) -> tuple[str, int, int]:
-    """(extension, width, height) of JPEG / PNG bytes; raises ValueError when they do not decode."""
-    try:
-        im = Image.open(io.BytesIO(data))
-        fmt, (w, h) = im.format, im.size
-        if fmt not in ("JPEG", "PNG"):
-            raise ValueError(f"{fmt} images are not supported (JPEG or PNG)")
-        if verify:
-            if fmt == "JPEG":
-                im.draft("L", (max(1, w // 8), max(1, h // 8)))  # DCT scaling: checks the data, fast
-            im.load()
-    except (OSError, UnidentifiedImageError, SyntaxError) as exc:
-        raise ValueError(str(exc) or type(exc).__name__) from None
-    return (".jpg" if fmt == "JPEG" else ".png"), int(w), int(h)
-
-
-_RAW_CHANNELS = {
-    "rgb8": 3,
-    "bgr8": 3,
-    "rgba8": 4,
-    "bgra8": 4,
-    "mono8": 1,
-    "8UC1": 1,
-    "8UC3": 3,
-    "mono16": 1,
-    "16UC1": 1,
-}
-
-
-def _raw_to_png(msg: mr.RawImageMsg) -> tuple[bytes, int, int]:
-    ch = _RAW_CHANNELS.get(msg.encoding)
-    if ch is None:
-        raise ValueError(f"raw image encoding {msg.encoding!r} is not supported")
-    dtype = (
-        np.dtype(">u2" if msg.is_bigendian else "<u2")
-        if msg.encoding in ("mono16", "16UC1")
-        else np.dtype(np.uint8)
-    )
-    row = msg.width * ch * dtype.itemsize
-    step = msg.step or row
-    if step < row or len(msg.data) < step * msg.height:
-        raise ValueError(f"raw image data too short for {msg.width}x{msg.height} {msg.encoding}")
-    buf = np.frombuffer(msg.data, np.uint8, count=step * msg.height).reshape(msg.height, step)[:, :row]
-    img = (
-        np.ascontiguousarray(buf)
-        .view(dtype)
-        .reshape(msg.height, msg.width, ch)
-        .astype(dtype.newbyteorder("="))
-    )
-    conv = {"rgb8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGBA2BGRA}.get(msg.encoding)
-    img = cv2.cvtColor(img, conv) if conv is not None else img
-    ok, png = cv2.imencode(".png", img if ch > 1 else img[:, :, 0])
-    if not ok:
-        raise ValueError("PNG encoding failed")
-    return png.tobytes(), msg.width, msg.height
-
-
-def _store(msg: mr.ImageMsg | mr.RawImageMsg, out_dir: Path, stem: str, verify: bool) -> StoredImage:
-    """Write the image under `out_dir/stem.<ext>`: compressed bytes unchanged, raw pixels as PNG."""
-    if isinstance(msg, mr.RawImageMsg):
-        data, w, h = _raw_to_png(msg)
-        ext = ".png"
-    else:
-        try:
-            ext, w, h = _check_encoded(msg.data, verify)
-            data = msg.data
-        except ValueError:
-            # Other formats (WebP, ...) OpenCV can read become PNG; anything else is undecodable.
-            img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise
-            ok, png = cv2.imencode(".png", img)
-            if not ok:
-                raise
-            data, ext, (h, w) = png.tobytes(), ".png", img.shape[:2]
-    rel = stem + ext
-    path = out_dir / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)  # made durable by one sync before the directory is renamed into place
-    return StoredImage(msg.stamp_ns, rel, int(w), int(h), msg.frame_id)
 
 
 # --------------------------------------------------------------------------- calibration
@@ -499,7 +146,7 @@ def check_inputs(paths: Sequence[Path], cfg: IngestConfig) -> list[InputLog]:
     missing = sorted(t for t in named if not any(t in ix.channels for ix in indexes))
     if missing:
         raise InputFileError(
-            f"{paths[0]}: topic {missing[0]} is in none of the logs; topics: {_topic_list(indexes[0])}"
+            f"{paths[0]}: topic {missing[0]} is in none of the logs; topics: {topic_list(indexes[0])}"
         )
     return inputs
 
@@ -753,7 +400,7 @@ def _read_log(
                 stem = f"{ad.source.agent}/{counters[m.topic]:06d}"
                 counters[m.topic] += 1
                 try:
-                    ad.images.append(_store(m, tmp, stem, cfg.verify_images))
+                    ad.images.append(store_image(m, tmp, stem, cfg.verify_images))
                 except ValueError as exc:
                     ad.undecodable += 1
                     ad.first_bad = ad.first_bad or str(exc)

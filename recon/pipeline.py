@@ -35,6 +35,7 @@ import numpy as np
 from aerial_common.config import to_dict
 from aerial_common.errors import InputFileError, UserError
 from recon import ingest as ingest_mod
+from recon import sources
 from recon.config import ReconConfig
 from recon.dense import planned_steps, run_dense
 from recon.enhance import enhance_frames
@@ -115,7 +116,7 @@ class _Context:
 
 def stage_ingest(ctx: _Context) -> dict[str, Any]:
     """Logs -> images/, ingest/frames.json (+ site, structure, truth)."""
-    ctx.progress.begin("ingest", "reading logs", ingest_mod.planned_images(ctx.logs, ctx.cfg.ingest))
+    ctx.progress.begin("ingest", "reading logs", sources.planned_images(ctx.logs, ctx.cfg.ingest))
     try:
         out = ingest_mod.ingest(ctx.logs, ctx.layout, ctx.cfg.ingest, ctx.progress.advance)
     finally:

@@ -30,16 +30,10 @@ from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.logwriter import LogRates, McapLogWriter
 from recon import mcap_reader as mr
 from recon.frames import read_frames_json
-from recon.ingest import (
-    IngestConfig,
-    PoseTrack,
-    StaticTree,
-    camera_centre_covariance,
-    describe_log,
-    ingest,
-    plan_sources,
-)
+from recon.ingest import IngestConfig, describe_log, ingest
 from recon.layout import RunLayout
+from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
+from recon.sources import plan_sources
 from tests.ros2_fixture import split_extrinsic, write_ros2_log
 
 ANCHORS = {0: (0.0, 0.0, 0.0), 1: (26.1, 0.0, 0.0), 2: (6.6, 24.8, 0.0), 3: (19.5, 18.2, 0.0)}
