@@ -17,7 +17,7 @@ from html import escape
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from review.export import ExportData, ExportedDefect
+    from review.formats import ExportData, ExportedDefect
 
 MAX_OBSERVATION_ROWS = 25
 

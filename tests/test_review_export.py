@@ -29,6 +29,7 @@ from aerial_common.logcontract import Georeference
 from recon.frames import FrameRecord
 from recon.layout import InputLog, RunLayout
 from review import export as ex
+from review import formats
 from review.export import export_bytes, export_defects, export_path, export_revisit
 from review.geo import site_to_wgs84
 from review.records import DefectRecord
@@ -197,7 +198,7 @@ def test_csv_rows_frames_column_and_crop_files(run: RunLayout) -> None:
     with path.open(newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["id"]) for r in rows] == [1, 2, 3]
-    assert set(ex.CSV_COLUMNS) == set(rows[0])
+    assert set(formats.CSV_COLUMNS) == set(rows[0])
     for k, r in enumerate(rows):
         p, n = DEFECTS[k]
         assert [float(r[c]) for c in ("x_m", "y_m", "z_m")] == pytest.approx(p)
@@ -205,7 +206,7 @@ def test_csv_rows_frames_column_and_crop_files(run: RunLayout) -> None:
         lat, lon, h = site_to_wgs84(np.array(p), GEO)[0]
         assert (float(r["latitude_deg"]), float(r["longitude_deg"])) == pytest.approx((lat, lon), abs=1e-12)
         assert float(r["height_m"]) == pytest.approx(h)
-        frames = ex.parse_frames_column(r["frames"])
+        frames = formats.parse_frames_column(r["frames"])
         assert (f"agent1/{k:06d}", 159.5, 119.5) in frames and int(r["n_frames"]) == len(frames)
         crop = path.parent / r["crop_path"]
         assert crop.is_file() and crop.parent.name == "round2_crops"
