@@ -407,8 +407,7 @@ class DefectTruth:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            **self.extra,
+        core = {
             "id": self.id,
             "category": self.category,
             "severity": self.severity,
@@ -416,6 +415,7 @@ class DefectTruth:
             "normal": list(self.normal),
             "extent_m": self.extent_m,
         }
+        return {**core, **{k: v for k, v in self.extra.items() if k not in core}}
 
 
 def defects_to_json(defects: list[DefectTruth]) -> bytes:

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.config import spec
+from aerial_common.logcontract import DefectTruth
 from flightsim.appearance import value_noise
 from flightsim.structure import PART_BLADE, PART_NAMES, PART_TOWER, Structure
 
@@ -92,17 +93,11 @@ class Defect:
     look_seed: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "id": self.id,
-            "category": self.category,
-            "severity": self.severity,
-            "position_m": list(self.position_m),
-            "normal": list(self.normal),
-            "extent_m": self.extent_m,
-            "part": self.part,
-            "part_id": self.part_id,
-            "look_seed": self.look_seed,
-        }
+        """The log contract's ground-truth record (logcontract.DefectTruth), with the simulator's extras."""
+        extra = {"part": self.part, "part_id": self.part_id, "look_seed": self.look_seed}
+        return DefectTruth(
+            self.id, self.category, self.severity, self.position_m, self.normal, self.extent_m, extra
+        ).to_dict()
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> Defect:
