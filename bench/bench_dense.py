@@ -13,27 +13,43 @@ runs/sample made under runs/bench-dense; runs/sample itself is never written):
    observed mask for all): F@2/5/10 cm, median accuracy and completeness, overall, pooled by texture
    class (textured base / mixed door band / white tower) and per height band.
 
+Speed against a baseline (`--baseline TREE`, a source tree of the code to compare with, e.g.
+`git archive HEAD | tar -x -C /tmp/base`): the dense stage of TREE and of this tree, each in its own
+process (PYTHONPATH-style: TREE's `recon` is imported) on its own scratch run (symlinks to the run's
+inputs, a fresh dense/ so every map is computed), on the same views — with `--views N` the N registered
+views of lowest camera height (the issue's ~150-keyframe size), the others left out as unregistered —
+one after the other in the same invocation. The table gives each sub-stage (photometric, geometric,
+fusion, mesh), the stage total, the wall time per view, the median time per depth map (one worker's
+photometric + geometric task), the peak memory and the products, with new / base ratios; then the scores
+of both products.
+
 Run: nice .venv/bin/python bench/bench_dense.py [RUN_DIR] [--json out.json] [--skip-dense]
-     [--skip-ceiling] [--fresh]
+     [--skip-ceiling] [--fresh] [--baseline TREE [--views N] [--skip-eval]]
 The script lowers its own priority (nice 10). Timings on the shared 2-core machines vary up to 2x between
-runs: read the dense / ceiling ratios, measured in the same run, and say "loaded".
+runs: read the dense / ceiling (or new / base) ratios, measured in the same run, and say "loaded".
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
 import os
 import resource
 import shutil
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import trimesh
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# A child process benchmarking another tree (--baseline) imports that tree's recon.
+_TREE_ENV = "BENCH_DENSE_TREE"
+sys.path.insert(0, os.environ.get(_TREE_ENV) or str(Path(__file__).resolve().parents[1]))
 
 from recon import evaluate as ev  # noqa: E402
 from recon.frames import read_frames_json  # noqa: E402
@@ -106,10 +122,24 @@ def prepare_run(run_dir: Path | None, fresh: bool) -> RunLayout:
     return layout
 
 
-def run_dense_stage(layout: RunLayout) -> dict[str, Any]:
+def lowest_views(frames: list[Any], n: int | None) -> tuple[list[Any], float | None]:
+    """The frames with only the `n` registered views of lowest camera height left registered (None: all),
+    and that height limit (m, site z)."""
+    reg = sorted((f for f in frames if f.status == "registered"), key=lambda f: float(f.world_from_cam[2, 3]))
+    if n is None or n >= len(reg):
+        return frames, None
+    keep = {f.frame_id for f in reg[:n]}
+    out = [
+        f if f.status != "registered" or f.frame_id in keep else f.replace(status="unregistered")
+        for f in frames
+    ]
+    return out, float(reg[n - 1].world_from_cam[2, 3])
+
+
+def run_dense_stage(layout: RunLayout, num_views: int | None = None) -> dict[str, Any]:
     from recon.dense import DenseConfig, run_dense
 
-    frames = read_frames_json(layout.sfm_frames)
+    frames, _ = lowest_views(read_frames_json(layout.sfm_frames), num_views)
     cfg = DenseConfig()
     t0 = time.perf_counter()
     with PeakMemory() as mem:
@@ -123,6 +153,218 @@ def run_dense_stage(layout: RunLayout) -> dict[str, Any]:
         **_rusage_mib(),
         "registered": sum(f.status == "registered" for f in frames),
     }
+
+
+# --------------------------------------------------------------------------- new code against a baseline
+
+_SCRATCH_OWN = {"dense", "logs", "review", "exports", "bench_ceiling", "bench_compare"}
+
+
+def scratch_run(layout: RunLayout, dest: Path) -> RunLayout:
+    """A run directory at `dest` sharing `layout`'s inputs by symlink, with its own empty dense/ and
+    logs/ (the source run is never written)."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    for entry in layout.root.iterdir():
+        if entry.name not in _SCRATCH_OWN:
+            (dest / entry.name).symlink_to(entry.resolve())
+    (dest / "logs").mkdir()
+    return RunLayout(dest)
+
+
+def run_stage_in_tree(tree: Path, run: RunLayout, num_views: int | None, out_json: Path) -> dict[str, Any]:
+    """The dense stage of the code in `tree`, in a child process (this script in --child mode)."""
+    env = {**os.environ, _TREE_ENV: str(Path(tree).resolve())}
+    env.pop("PYTHONPATH", None)
+    cmd = [sys.executable, str(Path(__file__).resolve()), str(run.root), "--child-json", str(out_json)]
+    if num_views is not None:
+        cmd += ["--views", str(num_views)]
+    subprocess.run(cmd, env=env, check=True)
+    return json.loads(out_json.read_text(encoding="utf-8"))
+
+
+def _row(label: str, base: float | None, new: float | None, fmt: str = "{:9.1f}") -> str:
+    b = "–" if base is None else fmt.format(base)
+    n = "–" if new is None else fmt.format(new)
+    ratio = f"{new / base:9.2f}" if base and new is not None else f"{'–':>9}"
+    return f"  {label:<34}{b:>10}{n:>10}{ratio}"
+
+
+def print_compare(res: dict[str, Any]) -> None:
+    b, n = res["base"], res["new"]
+    rb, rn = b["report"], n["report"]
+    tb, tn = rb.get("timings_s", {}), rn.get("timings_s", {})
+    views = rn.get("views", 0)
+    where = f"all {views} registered views"
+    if res["z_max_m"] is not None:
+        where = f"the {views} registered views of lowest camera height (z <= {res['z_max_m']:.2f} m)"
+    print(f"\ndense stage, new against base ({res['baseline']}), {where}; wall s, loaded 2-core machine")
+    print(f"  {'':<34}{'base':>10}{'new':>10}{'new/base':>9}")
+    for key in ("workspace", "views", "photometric", "geometric", "fusion", "mesh", "total"):
+        print(_row(key, tb.get(key), tn.get(key)))
+    print(_row("run_dense wall", b["wall_s"], n["wall_s"]))
+    per_b = tb.get("total", 0.0) / max(rb.get("views", 0), 1)
+    per_n = tn.get("total", 0.0) / max(views, 1)
+    print(_row("total per view", per_b, per_n, "{:9.3f}"))
+    sb, sn = rb.get("seconds_per_depth_map", {}), rn.get("seconds_per_depth_map", {})
+    print(_row("depth map, one worker (median)", sb.get("median"), sn.get("median"), "{:9.3f}"))
+    print(_row("depth map, one worker (mean)", sb.get("mean"), sn.get("mean"), "{:9.3f}"))
+    pb, pn = rb.get("pair_seconds", {}), rn.get("pair_seconds", {})
+    print(_row("photometric per pair (median)", pb.get("median"), pn.get("median"), "{:9.3f}"))
+    print(_row("peak memory, process tree MiB", b["peak_tree_rss_mib"], n["peak_tree_rss_mib"], "{:9.0f}"))
+    print(_row("depth maps written", rb["depth_maps"]["written"], rn["depth_maps"]["written"], "{:9.0f}"))
+    print(_row("pairs", rb.get("pairs"), rn.get("pairs"), "{:9.0f}"))
+    print(_row("fused points", rb.get("fused_points"), rn.get("fused_points"), "{:9.0f}"))
+    print(_row("mesh faces", rb.get("mesh_faces"), rn.get("mesh_faces"), "{:9.0f}"))
+    if "fusion_preloaded" in rn:
+        print(f"  fusion (new): {rn['fusion_memory_gb']:.2f} GB of maps and images, preloaded "
+              f"{rn['fusion_preloaded']}")  # fmt: skip
+    for label, r in (("base", b), ("new", n)):
+        for w in r["warnings"]:
+            print(f"  warning ({label}): {w}")
+
+
+def run_compare(
+    layout: RunLayout, baseline: Path, num_views: int | None, evaluate: bool, tasks: int
+) -> dict[str, Any]:
+    work = layout.root / "bench_compare"
+    work.mkdir(exist_ok=True)
+    _, z_max = lowest_views(read_frames_json(layout.sfm_frames), num_views)
+    res: dict[str, Any] = {"baseline": str(baseline), "views_requested": num_views, "z_max_m": z_max}
+    runs = {}
+    for label, tree in (("base", baseline), ("new", ROOT)):
+        runs[label] = scratch_run(layout, work / label)
+        print(f"dense stage of {label} ({tree}) on {runs[label].root} ...", flush=True)
+        res[label] = run_stage_in_tree(tree, runs[label], num_views, work / f"{label}.json")
+    print_compare(res)
+    if tasks > 0:
+        res["tasks"] = interleaved_tasks(runs["new"], baseline, num_views, tasks)
+        print_interleaved(res["tasks"])
+    if evaluate:
+        frames, _ = lowest_views(read_frames_json(layout.sfm_frames), num_views)
+        frames = [f for f in frames if f.status == "registered"]  # the truth these views saw
+        products: dict[str, tuple[str, Path | None]] = {}
+        for label, run in runs.items():
+            products[f"{label} fused"] = ("points", run.fused_ply)
+            products[f"{label} mesh"] = ("mesh", run.mesh_ply)
+        res["evaluation"] = evaluate_products(layout, products, frames)
+        print_scores(res["evaluation"])
+    return res
+
+
+def _load_depth_module(tree: Path, alias: str) -> Any:
+    """`recon/depth.py` of another source tree as module `alias` (it shares this tree's other modules)."""
+    spec = importlib.util.spec_from_file_location(alias, Path(tree) / "recon" / "depth.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[alias] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def interleaved_tasks(layout: RunLayout, baseline: Path, num_views: int | None, k: int) -> dict[str, Any]:
+    """Per-view photometric and geometric tasks of the baseline's recon/depth.py and of this tree's,
+    alternating base / new view by view in this one process (one OpenCV thread, as in a pool worker),
+    so both see the same background load: `k` views spread over the benchmarked ones, plus their
+    neighbours (whose photometric maps the geometric pass reads). Also how alike the maps come out."""
+    import cv2
+
+    from recon import depth as new_mod
+    from recon.dense import DenseConfig, _point_depths
+    from recon.dense_views import select_neighbours
+
+    mods = {"base": _load_depth_module(baseline, "bench_base_depth"), "new": new_mod}
+    cv2.setNumThreads(1)
+    frames, _ = lowest_views(read_frames_json(layout.sfm_frames), num_views)
+    registered = {f.image_path for f in frames if f.status == "registered"}
+    views, points = new_mod.read_views(layout.dense_workspace / "sparse")
+    views = [v for v in views if v.name in registered]
+    cfg = DenseConfig()
+    sel = select_neighbours(views, points, cfg.views)
+    by_name = {v.name: v for v in views}
+    names = sorted(sel.neighbours)
+    picked = [names[i] for i in np.linspace(0, len(names) - 1, min(k, len(names))).round().astype(int)]
+    need = sorted(set(picked) | {n.name for p in picked for n in sel.neighbours[p]} & set(names))
+    images = layout.dense_workspace / "images"
+    out = {lab: layout.root / "bench_compare" / "tasks" / lab for lab in mods}
+    for d in out.values():
+        shutil.rmtree(d, ignore_errors=True)
+
+    def path(lab: str, name: str, kind: str) -> Path:
+        return out[lab] / f"{name.replace('/', '_')}.{kind}.bin"
+
+    def photo(lab: str, name: str) -> Any:
+        m, v = mods[lab], by_name[name]
+        nb = tuple(
+            (o.name, images / o.name, o.K, o.world_from_cam, o.width, o.height)
+            for o in (by_name[n.name] for n in sel.neighbours[name])
+        )
+        return m.PhotometricTask(
+            name=name, image=images / name, K=v.K, world_from_cam=v.world_from_cam, width=v.width,
+            height=v.height, neighbours=nb, depth_range_m=sel.depth_range_m[name],
+            point_depths_m=_point_depths(v, points), out=path(lab, name, "photometric"),
+            cfg=m.DepthConfig(),
+        )  # fmt: skip
+
+    def geo(lab: str, name: str) -> Any:
+        m, v = mods[lab], by_name[name]
+        nb = tuple(
+            (path(lab, o.name, "photometric"), o.K, o.world_from_cam, o.width, o.height)
+            for o in (by_name[n.name] for n in sel.neighbours[name])
+        )
+        return m.GeometricTask(
+            name=name, K=v.K, width=v.width, height=v.height, world_from_cam=v.world_from_cam,
+            photometric=path(lab, name, "photometric"), neighbours=nb,
+            depth_out=path(lab, name, "geometric"), normal_out=path(lab, name, "normal"), cfg=m.DepthConfig(),
+        )  # fmt: skip
+
+    secs: dict[str, dict[str, list[float]]] = {lab: {"photometric": [], "geometric": []} for lab in mods}
+    for kind, make, todo in (("photometric", photo, need), ("geometric", geo, picked)):
+        for i, name in enumerate(todo):
+            for lab in ("base", "new") if i % 2 == 0 else ("new", "base"):
+                st = getattr(mods[lab], f"{kind}_task")(make(lab, name))
+                secs[lab][kind].append(st.seconds)
+    agree: dict[str, float] = {}
+    for kind, todo in (("photometric", need), ("geometric", picked)):
+        a = [new_mod.read_depth_map(path("base", n, kind)) for n in todo]
+        b = [new_mod.read_depth_map(path("new", n, kind)) for n in todo]
+        va = float(np.mean([np.mean(x > 0) for x in a]))
+        vb = float(np.mean([np.mean(x > 0) for x in b]))
+        both = sum(int(np.sum((x > 0) & (y > 0))) for x, y in zip(a, b))
+        close = sum(
+            int(np.sum(np.abs(x - y)[(x > 0) & (y > 0)] <= 1e-3 * x[(x > 0) & (y > 0)])) for x, y in zip(a, b)
+        )
+        either = sum(int(np.sum((x > 0) | (y > 0))) for x, y in zip(a, b))
+        agree[kind] = {"valid_base": va, "valid_new": vb, "both_of_either": both / max(either, 1),
+                       "within_0.1pct_of_both": close / max(both, 1)}  # fmt: skip
+    for d in out.values():
+        shutil.rmtree(d, ignore_errors=True)
+    return {"views": picked, "photometric_views": len(need), "seconds": secs, "agreement": agree}
+
+
+def print_interleaved(res: dict[str, Any]) -> None:
+    s = res["seconds"]
+    print(
+        f"\nper-view tasks, base and new alternating in one process (1 OpenCV thread): photometric on "
+        f"{res['photometric_views']} views, geometric on {len(res['views'])}; s, loaded"
+    )
+    print(f"  {'':<34}{'base':>10}{'new':>10}{'new/base':>9}")
+    for kind in ("photometric", "geometric"):
+        b, n = np.asarray(s["base"][kind]), np.asarray(s["new"][kind])
+        print(_row(f"{kind} per view (median)", float(np.median(b)), float(np.median(n)), "{:9.3f}"))
+        print(_row(f"{kind} per view (sum)", float(b.sum()), float(n.sum()), "{:9.2f}"))
+    tb = np.median(s["base"]["photometric"]) + np.median(s["base"]["geometric"])
+    tn = np.median(s["new"]["photometric"]) + np.median(s["new"]["geometric"])
+    print(_row("depth map (both passes, medians)", float(tb), float(tn), "{:9.3f}"))
+    for kind, a in res["agreement"].items():
+        print(
+            f"  {kind} maps: valid base {a['valid_base']:.4f}, new {a['valid_new']:.4f}; valid in both / in "
+            f"either {a['both_of_either']:.3f}; of those in both, within 0.1 %: "
+            f"{a['within_0.1pct_of_both']:.3f}"
+        )
+
+
+# --------------------------------------------------------------------------- the ceiling
 
 
 def run_ceiling(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
@@ -163,14 +405,16 @@ def run_ceiling(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
     }
 
 
-def evaluate_products(layout: RunLayout, products: dict[str, tuple[str, Path | None]]) -> dict[str, Any]:
+def evaluate_products(
+    layout: RunLayout, products: dict[str, tuple[str, Path | None]], frames: list[Any] | None = None
+) -> dict[str, Any]:
     """Scores of each product {label: ("points" | "mesh", path)} with one set of truth samples and one
-    observed mask."""
+    observed mask (the truth seen from `frames`, default: every frame of the run)."""
     cfg = ev.EvalConfig()
     t0 = time.perf_counter()
     truth, parts = ev.load_truth_mesh(layout.structure_ply)
     samples = ev.truth_samples(truth, parts, cfg)
-    views = ev.truth_views(layout, read_frames_json(layout.sfm_frames))
+    views = ev.truth_views(layout, frames if frames is not None else read_frames_json(layout.sfm_frames))
     observed = ev.observed_counts(samples, truth, views, cfg) >= cfg.min_views
     out: dict[str, Any] = {"observed_seconds": time.perf_counter() - t0, "products": {}}
     for label, (kind, path) in products.items():
@@ -234,7 +478,10 @@ def print_tables(result: dict[str, Any]) -> None:
                 f"    fusion time dense / ceiling: "
                 f"{d['report']['timings_s']['fusion'] / c['timings_s']['fusion']:.2f}"
             )
-    ev_all = result.get("evaluation", {})
+    print_scores(result.get("evaluation", {}))
+
+
+def print_scores(ev_all: dict[str, Any]) -> None:
     ev_res = ev_all.get("products", {})
     secs = ", ".join(f"{k} {v['seconds']:.1f}" for k, v in ev_res.items() if v)
     print(f"  evaluation   observed mask {ev_all.get('observed_seconds', 0.0):.1f} s; scoring {secs}")
@@ -271,12 +518,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-dense", action="store_true", help="score the run's existing dense outputs")
     ap.add_argument("--skip-ceiling", action="store_true")
     ap.add_argument("--fresh", action="store_true", help="recopy the sample run (default run dir only)")
+    ap.add_argument("--baseline", type=Path, help="source tree to compare the dense stage against")
+    ap.add_argument("--views", type=int, help="only the N registered views of lowest camera height")
+    ap.add_argument("--skip-eval", action="store_true", help="with --baseline: timings only, no scores")
+    ap.add_argument("--tasks", type=int, default=20, help="with --baseline: views for the interleaved A/B")
+    ap.add_argument("--child-json", type=Path, help=argparse.SUPPRESS)  # one stage run, for --baseline
     args = ap.parse_args(argv)
+    if args.child_json:
+        layout = RunLayout(args.run_dir)
+        stage = run_dense_stage(layout, args.views)
+        # The stage report `recon eval` looks for (its existence marks the dense stage as run).
+        layout.write_stage_report("dense", {"stage": "dense", "status": "done", **stage["report"]})
+        args.child_json.write_text(json.dumps(stage, default=str), encoding="utf-8")
+        return 0
     try:
         os.nice(10)
     except OSError:
         pass
     layout = prepare_run(args.run_dir, args.fresh)
+    if args.baseline:
+        result = run_compare(layout, args.baseline, args.views, not args.skip_eval, args.tasks)
+        if args.json:
+            layout.write_json(args.json, result)
+            print(f"\nJSON: {args.json}")
+        return 0
     if not (layout.truth_json.is_file() and layout.structure_ply.is_file()):
         sys.exit(f"{layout.root}: the log carried no ground truth (ingest/truth.json, structure.ply)")
     print(f"run: {layout.root}")

@@ -33,6 +33,7 @@ would copy mid-state), so a script calling `run_dense` with num_workers > 1 need
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -40,7 +41,7 @@ import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,35 +178,36 @@ def _write_cfg(path: Path, lines: Iterable[str]) -> None:
 # --------------------------------------------------------------------------- running tasks
 
 
-def _run_tasks(
-    fn: Callable[[Any], TaskStats],
-    tasks: Sequence[Any],
-    num_workers: int,
-    advance: Callable[[int], None],
-) -> list[TaskStats]:
-    if not tasks:
-        return []
-    if num_workers <= 1 or len(tasks) == 1:
+@contextlib.contextmanager
+def _executor(num_workers: int, num_tasks: int) -> Iterator[ProcessPoolExecutor | None]:
+    """One process pool for both passes (None: run in this process). Spawn, not fork: the parent holds
+    pycolmap / open3d threads that a fork would copy mid-state."""
+    if num_workers <= 1 or num_tasks <= 1:
         saved = cv2.getNumThreads()
         cv2.setNumThreads(1)
         try:
-            out = []
-            for t in tasks:
-                out.append(fn(t))
-                advance(1)
-            return out
+            yield None
         finally:
             cv2.setNumThreads(saved)
-    # spawn: the parent holds pycolmap / open3d threads that a fork would copy mid-state.
+        return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        max_workers=min(num_workers, len(tasks)), mp_context=ctx, initializer=depth_mod.init_worker
+        max_workers=min(num_workers, num_tasks), mp_context=ctx, initializer=depth_mod.init_worker
     ) as pool:
-        out = []
-        for st in pool.map(fn, tasks, chunksize=1):
-            out.append(st)
-            advance(1)
-        return out
+        yield pool
+
+
+def _run_tasks(
+    fn: Callable[[Any], TaskStats],
+    tasks: Sequence[Any],
+    pool: ProcessPoolExecutor | None,
+    advance: Callable[[int], None],
+) -> list[TaskStats]:
+    out = []
+    for st in pool.map(fn, tasks, chunksize=1) if pool is not None else map(fn, tasks):
+        out.append(st)
+        advance(1)
+    return out
 
 
 def _point_depths(view: View, points: np.ndarray, keep: int = 256) -> np.ndarray:
@@ -254,9 +256,6 @@ def _cpu_maps(
         )
         for name, nbrs in sel.neighbours.items()
     ]
-    t0 = time.perf_counter()
-    photo_stats = _run_tasks(depth_mod.photometric_task, photo, cfg.num_workers, advance)
-    timings["photometric"] = time.perf_counter() - t0
     geo = [
         GeometricTask(
             name=name,
@@ -281,9 +280,13 @@ def _cpu_maps(
         )
         for name, nbrs in sel.neighbours.items()
     ]
-    t0 = time.perf_counter()
-    geo_stats = _run_tasks(depth_mod.geometric_task, geo, cfg.num_workers, advance)
-    timings["geometric"] = time.perf_counter() - t0
+    with _executor(cfg.num_workers, len(photo)) as pool:
+        t0 = time.perf_counter()
+        photo_stats = _run_tasks(depth_mod.photometric_task, photo, pool, advance)
+        timings["photometric"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        geo_stats = _run_tasks(depth_mod.geometric_task, geo, pool, advance)
+        timings["geometric"] = time.perf_counter() - t0
     if not cfg.keep_photometric:
         for t in photo:
             t.out.unlink(missing_ok=True)
@@ -437,6 +440,8 @@ def run_dense(
         return report, warnings
     timings["fusion"] = fres.seconds
     report["fused_points"] = fres.points
+    report["fusion_memory_gb"] = round(fres.workspace_gb, 3)
+    report["fusion_preloaded"] = fres.preloaded
     if fres.points == 0 or fres.path is None:
         layout.fused_ply.unlink(missing_ok=True)
         warnings.append("dense: fusion produced no point (depth maps inconsistent or too sparse); no mesh")

@@ -18,14 +18,22 @@ Two passes, both per view and independent, hence run in a process pool by recon/
 Every map is written under a temporary name and renamed. A task whose output exists is skipped, which
 makes the passes resumable; recon/dense.py wipes the maps when the inputs or settings change.
 
+Speed (2 cores, 640x480): SGBM is most of the photometric pass, so it is fed only the part of the
+rectified pair where the reference can match (one `warpPerspective` per image does rectification,
+transpose / mirror, the disparity shift and the crop); the geometric pass is whole-map float32 array
+work (`cv2.transform`, `cv2.remap`) rather than per-point gathers; the map files are written and read
+with numpy (the format is a 3-number text header and planar float32, byte-identical to pycolmap's).
+
 Traps handled here (FACTS.md): `stereoRectify` wants the translation shaped (3, 1); SGBM leaves its
-leftmost numDisparities columns invalid (the images are padded); `NormalMap.from_array` copies memory
-in COLMAP's planar layout (`write_normal_map` passes the planes). Import cv2 before pycolmap: with the
-reverse order cv2's PNG writer crashed the process (libpng/zlib clash, seen with cv2 5.1 / pycolmap 4.2.1).
+leftmost numDisparities columns invalid (the window starts that far left of the reference); COLMAP's
+normal maps are planar (channel-major), which `pycolmap.NormalMap.from_array` silently assumes of its
+input (`write_normal_map` writes the planes). Import cv2 before pycolmap: with the reverse order cv2's
+PNG writer crashed the process (libpng/zlib clash, seen with cv2 5.1 / pycolmap 4.2.1).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -142,40 +150,39 @@ def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def write_depth_map(path: Path, depth_m: F32) -> None:
-    """COLMAP depth map (metres along +z_cam, 0 = none), atomically."""
+def write_colmap_array(path: Path, planes: F32) -> None:
+    """A COLMAP .bin map (text header "W&H&C&", then the C planes of H x W little-endian float32, the
+    layout of COLMAP's Mat<float>::Write, which pycolmap's DepthMap / NormalMap read) from (C, H, W),
+    atomically. Written here rather than through pycolmap's from_array + write, which took 10x longer
+    (35 ms for a 640x480 normal map)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    d = np.ascontiguousarray(depth_m, dtype=np.float32)
-    valid = d[d > 0]
-    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 0.0)
+    data = np.ascontiguousarray(planes, dtype="<f4")
+    c, h, w = data.shape
     tmp = _tmp(path)
     try:
-        pycolmap.DepthMap.from_array(d, lo, hi).write(tmp)
+        with tmp.open("wb") as f:
+            f.write(f"{w}&{h}&{c}&".encode("ascii"))
+            f.write(data.tobytes())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_depth_map(path: Path, depth_m: F32) -> None:
+    """COLMAP depth map (metres along +z_cam, 0 = none), atomically."""
+    write_colmap_array(path, np.asarray(depth_m, dtype=np.float32)[None])
 
 
 def write_normal_map(path: Path, normals: F32) -> None:
-    """COLMAP normal map (H, W, 3) camera frame, atomically. `from_array` copies raw memory into
-    COLMAP's planar (channel-major) layout, so hand it the planes reshaped to (H, W, 3)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w, _ = normals.shape
-    planar = np.ascontiguousarray(np.asarray(normals, dtype=np.float32).transpose(2, 0, 1)).reshape(h, w, 3)
-    tmp = _tmp(path)
-    try:
-        pycolmap.NormalMap.from_array(planar).write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """COLMAP normal map (H, W, 3) camera frame, atomically. COLMAP stores the channels as planes (the
+    trap of `pycolmap.NormalMap.from_array`, which copies raw memory in that layout)."""
+    write_colmap_array(path, np.asarray(normals, dtype=np.float32).transpose(2, 0, 1))
 
 
 def read_depth_map(path: Path) -> F32:
-    dm = pycolmap.DepthMap()
-    dm.read(Path(path))
-    return np.asarray(dm.to_array(), dtype=np.float32)
+    """(H, W) float32 depth map of a COLMAP .bin file."""
+    return read_colmap_array(path)[..., 0]
 
 
 def read_colmap_array(path: Path) -> F32:
@@ -187,8 +194,10 @@ def read_colmap_array(path: Path) -> F32:
         head.append(int(raw[pos:amp]))
         pos = amp + 1
     w, h, c = head
-    data = np.frombuffer(raw, dtype=np.float32, count=w * h * c, offset=pos)
-    return np.ascontiguousarray(data.reshape(c, h, w).transpose(1, 2, 0))
+    if len(raw) - pos != 4 * w * h * c:
+        raise InputFileError(f"{path}: damaged COLMAP map ({w}x{h}x{c}, {len(raw)} bytes)")
+    data = np.frombuffer(raw, dtype="<f4", count=w * h * c, offset=pos)
+    return np.ascontiguousarray(data.reshape(c, h, w).transpose(1, 2, 0), dtype=np.float32)
 
 
 def load_grey(path: Path, clahe_clip: float = 0.0) -> NDArray[np.uint8]:
@@ -243,6 +252,19 @@ def pixel_rays(K: F64, width: int, height: int, offset_px: float = 0.0) -> F64:
     return np.stack([u, v, np.ones_like(u)], axis=-1) @ Ki.T
 
 
+@functools.lru_cache(maxsize=8)
+def _rays32_cached(K_bytes: bytes, width: int, height: int) -> F32:
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    rays = pixel_rays(K, width, height).astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
+def _rays32(K: F64, width: int, height: int) -> F32:
+    """`pixel_rays(K, width, height)` in float32, cached: a worker sees the same few cameras."""
+    return _rays32_cached(np.ascontiguousarray(K, dtype=np.float64).tobytes(), width, height)
+
+
 @dataclass(frozen=True)
 class PairStats:
     num_disparities: int
@@ -269,10 +291,14 @@ def pair_depth(
 
     The pair is rectified with `stereoRectify` (zero disparity at infinity); a mostly vertical baseline
     is matched on transposed images and a neighbour on the left on mirrored ones, so SGBM always sees
-    the reference as the left image with positive disparities. The neighbour image is shifted by the
-    smallest disparity of the depth range and both are padded on the left by the search width, so the
-    whole reference has a disparity. Each reference pixel then takes the disparity at its rectified
-    position (nearest: no blending across depth edges)."""
+    the reference as the left image with positive disparities. With no lens distortion (an undistorted
+    workspace) rectification is a homography per image, so transposing, mirroring, the shift of the
+    neighbour by the smallest disparity and the crop are all folded into one `warpPerspective` per
+    image: SGBM gets only the rows and columns of the reference's footprint that the neighbour's can
+    match, plus the search width to their left (SGBM leaves the leftmost numDisparities columns
+    unmatched), from both images. Each
+    reference pixel then takes the disparity at its rectified position (nearest: no blending across
+    depth edges)."""
     t0 = time.perf_counter()
     h, w = ref.shape
     R = np.asarray(nbr_from_ref[:3, :3], dtype=float)
@@ -280,7 +306,6 @@ def pair_depth(
     R1, R2, P1, P2, *_ = cv2.stereoRectify(
         K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0
     )
-    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
     # Rectification turns both image planes (in-plane for a diagonal baseline, out of plane when the
     # baseline leaves the image plane); alpha = 1 keeps every pixel by zooming out. Grow the output
     # (up to max_rectified_growth per side) so the rectified focal length stays near the original.
@@ -292,7 +317,7 @@ def pair_depth(
             K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0,
             newImageSize=size,
         )  # fmt: skip
-        vertical = abs(P2[1, 3]) > abs(P2[0, 3])
+    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
     f = float(P1[0, 0])
     if not f > 0.5 * min(K_ref[0, 0], K_nbr[0, 0]):
         # Rectification degenerated (baseline close to an optical axis): no usable pair.
@@ -301,22 +326,15 @@ def pair_depth(
     mirror = tx > 0
     baseline_m = abs(tx)
 
-    map_ref = cv2.initUndistortRectifyMap(K_ref, None, R1, P1, size, cv2.CV_32FC1)
-    map_nbr = cv2.initUndistortRectifyMap(K_nbr, None, R2, P2, size, cv2.CV_32FC1)
-    rect_ref = cv2.remap(ref, *map_ref, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    rect_nbr = cv2.remap(nbr, *map_nbr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    mask_ref = cv2.remap(np.full(ref.shape, 255, np.uint8), *map_ref, cv2.INTER_NEAREST, borderValue=0) > 0
-    mask_nbr = cv2.remap(np.full(nbr.shape, 255, np.uint8), *map_nbr, cv2.INTER_NEAREST, borderValue=0) > 0
-
-    def to_sgbm(a: NDArray) -> NDArray:
-        a = a.T if vertical else a
-        return np.ascontiguousarray(a[:, ::-1] if mirror else a)
-
-    def from_sgbm(a: NDArray) -> NDArray:
-        a = a[:, ::-1] if mirror else a
-        return np.ascontiguousarray(a.T if vertical else a)
-
-    L, Rn, mL, mR = (to_sgbm(a) for a in (rect_ref, rect_nbr, mask_ref, mask_nbr))
+    # Image pixel -> SGBM pixel: rectifying homography, then transpose and / or mirror.
+    sgbm_w, sgbm_h = (size[1], size[0]) if vertical else size
+    S = np.eye(3)
+    if vertical:
+        S = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    if mirror:
+        S = np.array([[-1.0, 0.0, sgbm_w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ S
+    H_ref = S @ P1[:3, :3] @ R1 @ np.linalg.inv(K_ref)
+    H_nbr = S @ P2[:3, :3] @ R2 @ np.linalg.inv(K_nbr)
 
     # Disparity range: depth in the rectified frame is the reference depth times (R1 ray)_z; bound it
     # over the image corners and centre.
@@ -334,22 +352,34 @@ def pair_depth(
     if capped:
         num = cfg.max_num_disparities
         min_disp = _best_window(f * baseline_m, point_depths_m, d_lo, d_hi, num)
-    if min_disp >= L.shape[1]:
+    if min_disp >= sgbm_w:
         return np.zeros((h, w), np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
 
-    # Shift the neighbour right by min_disp so the search is [0, num); pad both left by num.
-    shifted = np.zeros_like(Rn)
-    shifted_m = np.zeros_like(mR)
-    if min_disp > 0:
-        shifted[:, min_disp:] = Rn[:, :-min_disp]
-        shifted_m[:, min_disp:] = mR[:, :-min_disp]
-    else:
-        shifted, shifted_m = Rn, mR
+    # Match only where a reference pixel can find a neighbour pixel: the reference's footprint in SGBM
+    # pixels (a homography keeps each image a quadrilateral), cut to the rows of the neighbour's and to
+    # the columns its footprint reaches over the search [min_disp, min_disp + num).
+    rc0, rc1, rr0, rr1 = _footprint(H_ref, w, h)
+    nc0, nc1, nr0, nr1 = _footprint(H_nbr, *nbr.shape[::-1])
+    c0 = max(rc0, nc0 + min_disp, 0)
+    c1 = min(rc1, nc1 + min_disp + num, sgbm_w)
+    r0 = max(rr0, nr0, 0)
+    r1 = min(rr1, nr1, sgbm_h)
+    if c1 <= c0 or r1 <= r0:
+        return np.zeros((h, w), np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
     block = cfg.block_size
     padw = num + block  # SGBM leaves about numDisparities + block/2 columns on the left unmatched
-    pad = ((0, 0), (padw, 0))
-    Lp = np.pad(L, pad)
-    Rp = np.pad(shifted, pad)
+    s = c0 - padw  # first SGBM column of the window, may be negative (zeros)
+    win = (c1 - s, r1 - r0)
+    # Window of the reference from SGBM column s; of the neighbour from s - min_disp (the shift that
+    # makes the search [0, num)).
+    W_ref = _translate(-s, -r0) @ H_ref
+    W_nbr = _translate(-(s - min_disp), -r0) @ H_nbr
+    L = cv2.warpPerspective(ref, W_ref, win, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    Rn = cv2.warpPerspective(nbr, W_nbr, win, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    ones_ref = np.full(ref.shape, 255, np.uint8)
+    ones_nbr = ones_ref if nbr.shape == ref.shape else np.full(nbr.shape, 255, np.uint8)
+    mL = cv2.warpPerspective(ones_ref, W_ref, win, flags=cv2.INTER_NEAREST, borderValue=0)[:, padw:] > 0
+    mR = cv2.warpPerspective(ones_nbr, W_nbr, win, flags=cv2.INTER_NEAREST, borderValue=0) > 0
     sgbm = cv2.StereoSGBM.create(
         minDisparity=0,
         numDisparities=num,
@@ -363,28 +393,45 @@ def pair_depth(
         speckleRange=cfg.speckle_range_px,
         mode=_SGBM_MODES[cfg.mode],
     )
-    raw = sgbm.compute(Lp, Rp)[:, padw:].astype(np.float32) / 16.0
+    raw = sgbm.compute(L, Rn)[:, padw:].astype(np.float32) * np.float32(1.0 / 16.0)
     ok = (raw >= 0) & mL
-    # The matched neighbour pixel must be a real (not border) pixel.
-    cols = np.arange(raw.shape[1])[None, :] - np.round(np.where(ok, raw, 0)).astype(int)
-    rows = np.broadcast_to(np.arange(raw.shape[0])[:, None], raw.shape)
-    ok &= cols >= 0
-    ok[ok] &= shifted_m[rows[ok], cols[ok]]
-    disp = np.where(ok, raw + min_disp, 0.0).astype(np.float32)
+    # The matched neighbour pixel must be a real (not border) pixel: window column k - disparity.
+    rr, kk = np.nonzero(ok)
+    nc = kk + padw - np.round(raw[rr, kk]).astype(np.intp)
+    ok[rr, kk] = mR[rr, nc]
+    disp = np.where(ok, raw + np.float32(min_disp), np.float32(0.0))
     disp[disp < cfg.min_disparity_px] = 0.0
-    disp_rect = from_sgbm(disp)
 
-    # Back to the reference map grid (rays through OpenCV (c - 0.5, r - 0.5)).
-    ray = pixel_rays(K_ref, w, h, offset_px=-0.5) @ R1.T  # reference rays in the rectified frame
-    proj = ray @ P1[:3, :3].T
-    mx = (proj[..., 0] / proj[..., 2]).astype(np.float32)
-    my = (proj[..., 1] / proj[..., 2]).astype(np.float32)
-    d = cv2.remap(disp_rect, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    # Back to the reference map grid (rays through OpenCV (c - 0.5, r - 0.5)): nearest disparity at
+    # each map pixel's position in the output window.
+    back = _translate(-c0, -r0) @ H_ref @ _translate(-0.5, -0.5)
+    d = cv2.warpPerspective(
+        disp, back, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )  # fmt: skip
+    # Depth along the reference axis = rectified depth / (R1 ray)_z, with ray = K⁻¹ (c - 0.5, r - 0.5, 1).
+    g = (R1 @ np.linalg.inv(K_ref))[2]
+    cols = (np.arange(w, dtype=np.float64) - 0.5) * g[0]
+    rows = (np.arange(h, dtype=np.float64) - 0.5) * g[1] + g[2]
+    ray_z = (rows[:, None] + cols[None, :]).astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        z_rect = np.where(d > 0, f * baseline_m / d, 0.0)
-        depth = np.where(d > 0, z_rect / ray[..., 2], 0.0)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth.astype(np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
+        depth = np.float32(f * baseline_m) / (d * ray_z)
+    depth[~(d > 0) | ~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth.astype(np.float32, copy=False), PairStats(num, min_disp, capped, time.perf_counter() - t0)
+
+
+def _footprint(H: F64, w: int, h: int) -> tuple[int, int, int, int]:
+    """Column and row bounds [c0, c1), [r0, r1) of a w x h image's pixels (edges at -0.5 and w - 0.5)
+    mapped by the homography H."""
+    edges = np.array([[[-0.5, -0.5]], [[w - 0.5, -0.5]], [[-0.5, h - 0.5]], [[w - 0.5, h - 0.5]]], np.float64)
+    xy = cv2.perspectiveTransform(edges, H).reshape(4, 2)
+    lo = np.floor(xy.min(axis=0)).astype(int)
+    hi = np.ceil(xy.max(axis=0)).astype(int) + 1
+    return int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])
+
+
+def _translate(dx: float, dy: float) -> F64:
+    return np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
 
 
 def _best_window(fb: float, point_depths_m: F64 | None, d_lo: float, d_hi: float, num: int) -> int:
@@ -405,18 +452,31 @@ def _best_window(fb: float, point_depths_m: F64 | None, d_lo: float, d_hi: float
 def combine_pairs(depths: Sequence[F32], rel_tol: float, min_agree: int) -> F32:
     """Per pixel: the mean of the pair depths within `rel_tol` of their median, where at least
     `min_agree` pairs do; 0 elsewhere."""
-    stack = np.stack([np.asarray(d, dtype=np.float32) for d in depths])
-    valid = stack > 0
-    n_valid = valid.sum(axis=0)
-    srt = np.sort(np.where(valid, stack, np.inf), axis=0)
-    lo = np.take_along_axis(srt, np.maximum((n_valid - 1) // 2, 0)[None], axis=0)[0]
-    hi = np.take_along_axis(srt, np.minimum(n_valid // 2, len(stack) - 1)[None], axis=0)[0]
-    med = np.where(n_valid > 0, 0.5 * (lo + hi), 0.0)
-    agree = valid & (np.abs(stack - med[None]) <= rel_tol * med[None])
-    n = agree.sum(axis=0)
-    out = np.where(n > 0, np.sum(np.where(agree, stack, 0.0), axis=0) / np.maximum(n, 1), 0.0)
-    out[n < min_agree] = 0.0
-    return out.astype(np.float32)
+    stack = [np.asarray(d, dtype=np.float32) for d in depths]
+    k = len(stack)
+    valid = [d > 0 for d in stack]
+    n_valid = np.sum(valid, axis=0)
+    # Median of the valid depths per pixel: invalid ones sort last as +inf; an elementwise
+    # transposition sort (k passes of min / max) is much faster than np.sort along a short axis.
+    srt = [np.where(v, d, np.float32(np.inf)) for d, v in zip(stack, valid)]
+    for p in range(k):
+        for i in range(p % 2, k - 1, 2):
+            a, b = srt[i], srt[i + 1]
+            srt[i], srt[i + 1] = np.minimum(a, b), np.maximum(a, b)
+    lo_idx = np.maximum((n_valid - 1) // 2, 0)
+    hi_idx = np.minimum(n_valid // 2, k - 1)
+    lo = np.choose(lo_idx, srt) if k > 1 else srt[0]
+    hi = np.choose(hi_idx, srt) if k > 1 else srt[0]
+    med = np.where(n_valid > 0, np.float32(0.5) * (lo + hi), np.float32(0.0))
+    tol = np.float32(rel_tol) * med
+    total = np.zeros_like(med)
+    n = np.zeros(med.shape, np.int32)
+    for d, v in zip(stack, valid):
+        agree = v & (np.abs(d - med) <= tol)
+        total += np.where(agree, d, np.float32(0.0))
+        n += agree
+    out = np.where(n >= max(min_agree, 1), total / np.maximum(n, 1), np.float32(0.0))
+    return out.astype(np.float32, copy=False)
 
 
 def consistency_counts(
@@ -429,34 +489,43 @@ def consistency_counts(
     """For each reference pixel with depth: how many of the other views' depth maps `(depth, K,
     world_from_cam)` see its 3-D point at the same depth (relative `rel_tol`; the best of the 2x2 pixels
     around its projection, so slanted surfaces are not penalised for the sampling). K are map
-    intrinsics (`MapGrid.map_K`: map pixel (c, r) is the ray K⁻¹ (c, r, 1))."""
+    intrinsics (`MapGrid.map_K`: map pixel (c, r) is the ray K⁻¹ (c, r, 1)).
+
+    Vectorised over the whole map in float32: a point at depth d on ray r projects into view o at
+    (d·a + t) with a = K_o R r and t = K_o t_o_from_ref (a per view pair, t per neighbour), and the
+    2x2 neighbour depths are gathered with nearest-pixel `cv2.remap` at integer positions."""
     h, w = depth_ref.shape
     count = np.zeros((h, w), np.int32)
-    vv, uu = np.nonzero(depth_ref > 0)
-    if vv.size == 0:
+    d = np.asarray(depth_ref, dtype=np.float32)
+    valid = d > 0
+    if not valid.any():
         return count
-    rays = np.stack([uu, vv, np.ones_like(uu)], axis=1).astype(float) @ np.linalg.inv(K_ref).T
-    X_ref = rays * depth_ref[vv, uu][:, None].astype(float)
-    X_w = X_ref @ world_from_ref[:3, :3].T + world_from_ref[:3, 3]
+    rays = _rays32(K_ref, w, h)
+    ref_from_world = np.linalg.inv(np.asarray(world_from_ref, dtype=float))
     for depth_o, K_o, world_from_o in others:
         ho, wo = depth_o.shape
-        X_o = (X_w - world_from_o[:3, 3]) @ world_from_o[:3, :3]
-        z = X_o[:, 2]
+        o_from_ref = np.linalg.inv(np.asarray(world_from_o, dtype=float)) @ np.linalg.inv(ref_from_world)
+        A = np.asarray(K_o, dtype=float) @ o_from_ref[:3, :3]
+        t = (np.asarray(K_o, dtype=float) @ o_from_ref[:3, 3]).astype(np.float32)
+        a = cv2.transform(rays, A.astype(np.float32))  # (h, w, 3): K_o R ray
+        z = d * a[..., 2] + t[2]
+        front = valid & (z > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (X_o @ K_o.T)[:, :2] / z[:, None]
-        u0 = np.floor(uv[:, 0])
-        v0 = np.floor(uv[:, 1])
-        inside = (z > 0) & (u0 >= 0) & (v0 >= 0) & (u0 < wo - 1) & (v0 < ho - 1)
-        idx = np.nonzero(inside)[0]
-        ui, vi, zi = u0[idx].astype(int), v0[idx].astype(int), z[idx]
-        best = np.full(idx.size, np.inf)
-        for du in (0, 1):
-            for dv in (0, 1):
-                d = depth_o[vi + dv, ui + du].astype(float)
-                err = np.where(d > 0, np.abs(d - zi) / zi, np.inf)
-                best = np.minimum(best, err)
-        hit = idx[best <= rel_tol]
-        count[vv[hit], uu[hit]] += 1
+            inv_z = np.where(front, 1.0 / z, 0.0).astype(np.float32)
+        u0 = np.floor((d * a[..., 0] + t[0]) * inv_z)
+        v0 = np.floor((d * a[..., 1] + t[1]) * inv_z)
+        inside = front & (u0 >= 0) & (v0 >= 0) & (u0 < wo - 1) & (v0 < ho - 1)
+        u0[~inside] = -10.0  # samples the (zero) border: no match
+        v0[~inside] = -10.0
+        tol = np.float32(rel_tol) * z
+        hit = np.zeros((h, w), bool)
+        src = np.ascontiguousarray(depth_o, dtype=np.float32)
+        for du in (0.0, 1.0):
+            for dv in (0.0, 1.0):
+                s = cv2.remap(src, u0 + du, v0 + dv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=0)  # fmt: skip
+                hit |= (s > 0) & (np.abs(s - z) <= tol)
+        count += hit & inside
     return count
 
 
@@ -487,35 +556,42 @@ def normals_from_depth(depth: F32, K: F64, window_px: int, max_jump: float) -> F
     the back-projected points after a masked box average of the points (an average of coplanar points
     stays on the plane, so a plane keeps its exact normal, holes and borders included); zero where the
     3x3 neighbourhood is not one surface (a missing neighbour or a relative depth step over
-    `max_jump`). K: map intrinsics (`MapGrid.map_K`)."""
-    d = depth.astype(np.float32)
+    `max_jump`). K: map intrinsics (`MapGrid.map_K`). Works on x, y, z planes (float32)."""
+    d = np.asarray(depth, dtype=np.float32)
     h, w = d.shape
+    n = np.zeros((h, w, 3), np.float32)
+    if h < 3 or w < 3:
+        return n
     valid = (d > 0).astype(np.float32)
-    P = pixel_rays(K, w, h).astype(np.float32) * d[..., None]
+    rays = _rays32(K, w, h)
+    P = [rays[..., i] * d for i in range(3)]  # the back-projected points, one plane per axis
     if window_px > 1:
         k = (window_px, window_px)
         den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        num = cv2.boxFilter(P * valid[..., None], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            Ps = np.where(den[..., None] > 0, num / den[..., None], 0.0).astype(np.float32)
+        inv = np.zeros_like(den)
+        np.divide(1.0, den, out=inv, where=den > 0)
+        # P is already 0 where the depth is missing, so the box sum of P is the masked sum.
+        Ps = [cv2.boxFilter(p, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT) * inv for p in P]
     else:
         Ps = P
-    n = np.zeros((h, w, 3), np.float32)
-    dx = Ps[1:-1, 2:] - Ps[1:-1, :-2]
-    dy = Ps[2:, 1:-1] - Ps[:-2, 1:-1]
-    c = np.cross(dx, dy)
+    dx = [p[1:-1, 2:] - p[1:-1, :-2] for p in Ps]
+    dy = [p[2:, 1:-1] - p[:-2, 1:-1] for p in Ps]
+    c = [dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0]]
     zc = d[1:-1, 1:-1]
     ok = zc > 0
+    tol = np.float32(max_jump) * zc
     for sl in ((slice(1, -1), slice(2, None)), (slice(1, -1), slice(None, -2)),
                (slice(2, None), slice(1, -1)), (slice(None, -2), slice(1, -1))):  # fmt: skip
         zn = d[sl]
-        ok &= (zn > 0) & (np.abs(zn - zc) <= max_jump * zc)
-    norm = np.linalg.norm(c, axis=-1)
+        ok &= (zn > 0) & (np.abs(zn - zc) <= tol)
+    norm = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
     ok &= norm > 0
-    c = np.where(ok[..., None], c / np.maximum(norm, 1e-12)[..., None], 0.0)
-    facing = np.sum(c * P[1:-1, 1:-1], axis=-1) > 0
-    c[facing] *= -1.0
-    n[1:-1, 1:-1] = c
+    # Unit length, zero where not one surface, and flipped to face the camera (n · X < 0).
+    scale = np.where(ok, np.float32(1.0) / np.maximum(norm, np.float32(1e-12)), np.float32(0.0))
+    facing = c[0] * P[0][1:-1, 1:-1] + c[1] * P[1][1:-1, 1:-1] + c[2] * P[2][1:-1, 1:-1]
+    scale[facing > 0] *= -1.0
+    for i in range(3):
+        n[1:-1, 1:-1, i] = c[i] * scale
     return n
 
 

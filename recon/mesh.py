@@ -72,7 +72,9 @@ class FusionConfig:
         2.0,
         lo=0.0,
         hi=256.0,
-        doc="LRU cache of maps and images, GB; fusion then runs on 1 thread (0: preload all, multi-threaded)",
+        doc="memory for the maps and images, GB: a workspace that fits is preloaded and fused on "
+        "num_threads; a larger one goes through an LRU cache of this size on 1 thread (COLMAP's cached "
+        "fusion is single-threaded) (0: always preload)",
     )
     bounding_box_m: tuple[float, ...] | None = spec(
         None, doc="keep points inside (xmin, ymin, zmin, xmax, ymax, zmax), site frame, m (None: all)"
@@ -135,6 +137,8 @@ class FusionResult:
     seconds: float
     path: Path | None
     images: int = 0  # images listed in stereo/fusion.cfg
+    workspace_gb: float = 0.0  # what the maps and images take in memory
+    preloaded: bool = False  # all held in memory and fused multi-threaded (else the 1-thread LRU cache)
 
 
 @dataclass(frozen=True)
@@ -161,10 +165,18 @@ def fuse(workspace: Path, out_ply: Path, cfg: FusionConfig) -> FusionResult:
     it, a listed image whose map or image file is missing or damaged, or a sparse model with no 3D points.
     0 fused points: no file (an older `out_ply` is removed) and `points == 0`. COLMAP logs through glog
     to stderr; wrap the call in recon.colmap.colmap_log to send that to the run's log.
+
+    Memory and threads: COLMAP fuses on `num_threads` only with every map and image preloaded; its LRU
+    cache (`use_cache`) runs on one thread. A workspace that fits in `cache_size_gb` would end up whole in
+    the cache anyway, so it is preloaded (the same memory, 2.3x faster on the 235-view sample with
+    2 cores); a larger one goes through the cache, keeping memory bounded by `cache_size_gb`. Threads
+    race on shared pixels, so a multi-threaded fusion varies by a few points from run to run.
     """
     t0 = time.perf_counter()
     workspace, out_ply = Path(workspace), Path(out_ply)
     names = _check_workspace(workspace)
+    need_gb = workspace_gb(workspace, names)
+    preload = not 0 < cfg.cache_size_gb < need_gb
     out_ply.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out_ply.name}.", suffix=".tmp.ply", dir=out_ply.parent)
     os.fchmod(fd, 0o666 & ~UMASK)  # mkstemp's 0600 would make the shared artifact private
@@ -172,7 +184,7 @@ def fuse(workspace: Path, out_ply: Path, cfg: FusionConfig) -> FusionResult:
     tmp = Path(tmp_name)
     vis = Path(f"{tmp}.vis")  # stereo_fusion writes point->image visibility beside the PLY; not used here
     try:
-        points = _stereo_fusion(workspace, tmp, cfg)
+        points = _stereo_fusion(workspace, tmp, cfg, use_cache=not preload)
         if points > 0:
             os.replace(tmp, out_ply)
         else:
@@ -185,10 +197,29 @@ def fuse(workspace: Path, out_ply: Path, cfg: FusionConfig) -> FusionResult:
         seconds=time.perf_counter() - t0,
         path=out_ply if points > 0 else None,
         images=len(names),
+        workspace_gb=need_gb,
+        preloaded=preload,
     )
 
 
-def _stereo_fusion(workspace: Path, out_tmp: Path, cfg: FusionConfig) -> int:
+def workspace_gb(workspace: Path, names: list[str]) -> float:
+    """Memory COLMAP's fusion needs to hold the listed images' maps and RGB bitmaps, GB (its Workspace
+    keeps float32 depth and normal maps and 8-bit RGB images)."""
+    from PIL import Image
+
+    total = 0
+    for name in names:
+        for kind in ("depth_maps", "normal_maps"):
+            total += (Path(workspace) / "stereo" / kind / f"{name}.geometric.bin").stat().st_size
+        try:
+            with Image.open(Path(workspace) / "images" / name) as im:  # reads the header only
+                total += 3 * im.width * im.height
+        except OSError as exc:
+            raise InputFileError(f"{Path(workspace) / 'images' / name}: unreadable image ({exc})") from None
+    return total / 1e9
+
+
+def _stereo_fusion(workspace: Path, out_tmp: Path, cfg: FusionConfig, use_cache: bool) -> int:
     import pycolmap  # only fusion needs it; recon.colmap is the project's general pycolmap seam
 
     opts = pycolmap.StereoFusionOptions(
@@ -201,7 +232,7 @@ def _stereo_fusion(workspace: Path, out_tmp: Path, cfg: FusionConfig) -> int:
         max_depth_error=cfg.max_depth_error,
         max_normal_error=cfg.max_normal_error_deg,
         check_num_images=cfg.check_num_images,
-        use_cache=cfg.cache_size_gb > 0,
+        use_cache=use_cache,
         cache_size=max(cfg.cache_size_gb, 0.05),
     )
     if cfg.bounding_box_m is not None:

@@ -14,6 +14,7 @@ import pycolmap
 import pytest
 
 from aerial_common.errors import UserError
+from recon import depth as dm
 from recon.dense import DenseConfig, resolve_backend, run_dense
 from recon.dense_views import View, ViewSelectionConfig, select_neighbours
 from recon.depth import DepthConfig, pixel_rays
@@ -158,6 +159,23 @@ def test_dense_stage_reconstructs_the_true_surface(world) -> None:
     changed = dataclasses.replace(FAST, depth=DepthConfig(scale=1.0, geom_rel_tol=0.02))
     third, _ = run_dense(layout, frames, changed)
     assert not third["workspace_resumed"] and third["depth_maps"]["written"] == 8
+
+
+def test_process_pool_writes_the_same_maps(world) -> None:
+    """Both passes through one pool of 2 spawned workers give the maps of the in-process run."""
+    cfg = dataclasses.replace(FAST, mesh=dataclasses.replace(FAST.mesh, min_points=10**8))  # no mesh needed
+    maps = {}
+    for workers in (1, 2):
+        layout, frames = _run_dir(world, f"pool{workers}", keep=[0, 1, 2, 3])
+        report, _ = run_dense(layout, frames, dataclasses.replace(cfg, num_workers=workers))
+        assert report["depth_maps"]["written"] == 4
+        maps[workers] = {
+            p.relative_to(layout.dense_workspace): dm.read_colmap_array(p)
+            for p in sorted(layout.dense_workspace.rglob("*.geometric.bin"))
+        }
+    assert maps[1].keys() == maps[2].keys() and len(maps[1]) == 8  # depth and normal maps
+    for key, depth in maps[1].items():
+        np.testing.assert_array_equal(maps[2][key], depth)
 
 
 def test_empty_fusion_is_reported_and_not_meshed(world) -> None:

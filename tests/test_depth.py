@@ -114,6 +114,40 @@ def test_consistency_filter_rejects_injected_depths(scene) -> None:
     assert np.mean(count[good] >= 1) > 0.85  # the rest: occluded or outside both neighbours
 
 
+def _count_at(depth, K, world_from_ref, others, rel_tol, r, c) -> int:
+    """consistency_counts for one pixel, written out plainly (the reference for the vectorised one)."""
+    X_w = world_from_ref @ np.append(np.linalg.inv(K) @ [c, r, 1.0] * depth[r, c], 1.0)
+    n = 0
+    for d_o, K_o, world_from_o in others:
+        X_o = (np.linalg.inv(world_from_o) @ X_w)[:3]
+        if X_o[2] <= 0:
+            continue
+        u, v = (K_o @ X_o)[:2] / X_o[2]
+        u0, v0 = int(np.floor(u)), int(np.floor(v))
+        if not (0 <= u0 < d_o.shape[1] - 1 and 0 <= v0 < d_o.shape[0] - 1):
+            continue
+        near = d_o[v0 : v0 + 2, u0 : u0 + 2]
+        n += bool(np.any((near > 0) & (np.abs(near - X_o[2]) <= rel_tol * X_o[2])))
+    return n
+
+
+def test_consistency_counts_match_the_per_pixel_rule(scene) -> None:
+    sc, K, poses, _ = scene
+    grid = dm.map_grid(K, W, H, 1.0)
+    rng = np.random.default_rng(3)
+    maps = {i: true_depth(sc, poses[i], grid.map_K, W, H) for i in (1, 2, 3)}
+    ref = maps[2] * rng.choice([1.0, 1.004, 1.03], size=maps[2].shape).astype(np.float32)  # some off
+    others = [(maps[i], grid.map_K, poses[i]) for i in (1, 3)]
+    count = dm.consistency_counts(ref, grid.map_K, poses[2], others, rel_tol=0.01)
+    assert set(np.unique(count[ref > 0])) == {0, 1, 2}
+    assert np.all(count[ref == 0] == 0)
+    rr, cc = np.nonzero(ref > 0)
+    pick = rng.choice(rr.size, 400, replace=False)
+    want = [_count_at(ref, grid.map_K, poses[2], others, 0.01, rr[k], cc[k]) for k in pick]
+    # float32 against float64 may flip a pixel whose error sits on the tolerance
+    assert np.mean(count[rr[pick], cc[pick]] == np.array(want)) > 0.99
+
+
 def test_normals_of_a_plane_face_the_camera() -> None:
     K = pinhole_K(160, 120)
     grid = dm.map_grid(K, 160, 120, 1.0)
@@ -157,3 +191,15 @@ def test_map_files_round_trip_in_colmap_layout(tmp_path: Path) -> None:
     # The file holds the planes (what COLMAP reads): channel k of pixel (r, c) is normals[r, c, k].
     np.testing.assert_array_equal(dm.read_colmap_array(npath), normals)
     assert sorted(p.name for p in dpath.parent.iterdir()) == ["x.jpg.geometric.bin"]  # no temp left
+    # Byte for byte what pycolmap writes (the files are written without it, for speed).
+    import pycolmap
+
+    ref_d, ref_n = tmp_path / "ref_depth.bin", tmp_path / "ref_normal.bin"
+    pycolmap.DepthMap.from_array(depth, 0.0, float(depth.max())).write(ref_d)
+    planar = np.ascontiguousarray(normals.transpose(2, 0, 1)).reshape(30, 40, 3)  # from_array's layout trap
+    pycolmap.NormalMap.from_array(planar).write(ref_n)
+    assert dpath.read_bytes() == ref_d.read_bytes()
+    assert npath.read_bytes() == ref_n.read_bytes()
+    back = pycolmap.DepthMap()
+    back.read(dpath)
+    np.testing.assert_array_equal(np.asarray(back.to_array()), depth)

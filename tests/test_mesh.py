@@ -375,6 +375,21 @@ def test_fusion_of_exact_maps_lies_on_the_surface(workspace, tmp_path: Path) -> 
     assert np.median(np.sum(n[wall, :2] * radial, axis=1)) > 0.95
 
 
+def test_fusion_preloads_what_fits_else_caches(workspace, tmp_path: Path) -> None:
+    """A workspace within cache_size_gb is preloaded (COLMAP fuses it multi-threaded); a larger one goes
+    through the single-threaded LRU cache. Both fuse the same surface."""
+    truth, ws = workspace
+    held = fuse(ws, tmp_path / "held.ply", FusionConfig(min_num_pixels=3, num_threads=2))
+    cached = fuse(ws, tmp_path / "cached.ply", FusionConfig(min_num_pixels=3, cache_size_gb=1e-6))
+    assert held.preloaded and not cached.preloaded
+    # 8 views of 3 float32 normal + 1 depth channels and RGB images
+    assert 0 < held.workspace_gb == cached.workspace_gb < 0.1
+    assert abs(held.points - cached.points) <= 0.02 * cached.points  # threads race on shared pixels
+    for res in (held, cached):
+        err = _distance(_scene(truth), np.asarray(o3d.io.read_point_cloud(str(res.path)).points))
+        assert np.median(err) < 1e-3 and np.percentile(err, 99) < 5e-3
+
+
 def test_fusion_of_half_size_maps(tmp_path: Path) -> None:
     truth = _surface(arc_deg=200, plane_xy=(-8.0, 12.0, -10.0, 10.0))
     _write_workspace(tmp_path / "ws", truth, scale=0.5)
