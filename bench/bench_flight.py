@@ -10,7 +10,13 @@ Prints, from seeded runs of the tower and blade missions in calm and gusty wind:
   (`delayed_update = "carry"`, the default) beside the exact re-propagation it replaced, interleaved
   repeats in one process: real-time factor (best of the repeats) and the accuracy figures of both.
 
+With `--against DIR` (another checkout of the project, e.g. `git archive HEAD | tar -x -C DIR`), only the
+real-time factor of every row above is measured, for that tree and for this one: each row in its own
+process, the two trees interleaved, under the same nice level, CPU-time RTF (best of `--repeats`) and the
+ratio, beside both trees' accuracy figures (which a pure speed change must leave unchanged).
+
 Usage: .venv/bin/python bench/bench_flight.py [--quick] [--seed N] [--delayed-only] [--repeats N]
+       .venv/bin/python bench/bench_flight.py --against DIR [--quick] [--seed N] [--repeats N]
 """
 
 from __future__ import annotations
@@ -22,7 +28,11 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -65,6 +75,7 @@ def run(cfg: MissionConfig, **kw) -> dict:  # noqa: ANN003
     result = simulate(cfg, **kw)
     m = mission_metrics(result)
     m["wall_s"] = time.perf_counter() - t0
+    m["cpu_rtf"] = result.cpu_real_time_factor
     return m
 
 
@@ -74,7 +85,15 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--delayed-only", action="store_true", help="only the delayed-update comparison")
     ap.add_argument("--repeats", type=int, default=2, help="repeats of the delayed-update comparison")
+    ap.add_argument("--against", type=Path, help="another checkout: RTF of both trees, row by row")
+    ap.add_argument("--row", nargs=2, metavar=("MISSION", "WIND"), help=argparse.SUPPRESS)  # child process
     args = ap.parse_args()
+    if args.row:
+        print(json.dumps(_row_figures(*args.row, args.seed)))
+        return
+    if args.against:
+        against_table(args.against, ("tower",) if args.quick else ("tower", "blade"), args.seed, args.repeats)
+        return
     if args.delayed_only:
         delayed_update_table(args.seed, args.repeats)
         return
@@ -92,7 +111,7 @@ def main() -> None:
     hdr = (
         f"{'mission':7} {'wind':6} {'track RMSE m':>13} {'target':>7} {'paper':>6} {'est3D LOS':>10} "
         f"{'estZ LOS':>9} {'est3D NLOS':>11} {'estZ NLOS':>10} {'MPC med ms':>11} {'MPC p99 ms':>11} "
-        f"{'RTF':>6} {'min sep m':>10}"
+        f"{'RTF':>6} {'CPU RTF':>8} {'min sep m':>10}"
     )
     print(hdr)
     print("-" * len(hdr))
@@ -106,11 +125,16 @@ def main() -> None:
             f"{name:7} {wind:6} {nlos['tracking_rmse_m']:13.3f} {TARGET_TRACK[(name, wind)]:7.2f} "
             f"{PAPER[name] if wind == 'gusty' else float('nan'):6.3f} {los['estimation_rmse_3d_m']:10.3f} "
             f"{z_los:9.3f} {nlos['estimation_rmse_3d_m']:11.3f} {z_nlos:10.3f} {med:11.3f} {p99:11.3f} "
-            f"{nlos['real_time_factor']:6.1f} {sep if sep is not None else float('nan'):10.1f}"
+            f"{nlos['real_time_factor']:6.1f} {nlos['cpu_rtf']:8.1f} "
+            f"{sep if sep is not None else float('nan'):10.1f}"
         )
     print(
         "targets: calm track <= 0.15 m; gusty tower <= 0.55, blade <= 1.37; "
-        "est 3-D <= 0.10 (LOS), <= 0.20 (NLOS); MPC median <= 0.5 ms; RTF >= 10 (no camera)"
+        "est 3-D <= 0.10 (LOS), <= 0.20 (NLOS); MPC median <= 0.5 ms; RTF >= 10 (no camera, one core)"
+    )
+    print(
+        "RTF: simulated s per wall s of the loop; CPU RTF: per CPU s of this process (what the loop gets on "
+        "a core of its own; on a shared machine wall RTF also counts other processes' turns)"
     )
 
     # Real-time factor: our loop vs the naive loop, same mission segment, same process.
@@ -121,7 +145,8 @@ def main() -> None:
 
     naive_cfg = _with(cfg, estimator={"discretisation": "van_loan"})
     original = sim_mod._ShiftedReference
-    sim_mod._ShiftedReference = lambda ref, t0, v: _PointwiseReference(original(ref, t0, v))  # type: ignore[assignment]
+    # The naive loop samples the plan's own reference point by point (no table on the loop's grid either).
+    sim_mod._ShiftedReference = lambda ref, t0, v, **_: _PointwiseReference(original(ref, t0, v))  # type: ignore[assignment]
     try:
         naive = simulate(naive_cfg, max_sim_s=seg)
     finally:
@@ -139,6 +164,73 @@ def main() -> None:
         )
     print(f"speed-up {naive.wall_time_s / ours.wall_time_s:.1f}×")
     delayed_update_table(args.seed, args.repeats)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _row_figures(mission: str, wind: str, seed: int) -> dict:
+    """One row (NLOS on, as in the table) in this process, for `--against`: whichever tree's flightsim
+    PYTHONPATH puts first."""
+    import flightsim
+
+    cfg = _with(load_mission(REPO / "configs" / f"{mission}.toml", {"seed": seed}), wind={"preset": wind})
+    r = simulate(cfg)
+    m = mission_metrics(r)
+    return {
+        "flightsim": str(Path(flightsim.__file__).resolve().parent),
+        "rtf": r.real_time_factor,
+        "cpu_rtf": r.cpu_real_time_factor,
+        "track": m["tracking_rmse_m"],
+        "est3d": m["estimation_rmse_3d_m"],
+        "estz": max(a["estimation_rmse_vertical_m"] for a in m["agents"]),
+        "mpc_med": float(np.median([a["mpc_solve_median_ms"] for a in m["agents"]])),
+        "mpc_p99": float(np.max([a["mpc_solve_p99_ms"] for a in m["agents"]])),
+    }
+
+
+def against_table(other: Path, missions: tuple[str, ...], seed: int, repeats: int) -> None:
+    """CPU-time real-time factor of every row for `other` (a checkout) and this tree, each run in its own
+    process (same nice level as this one), interleaved and alternating which goes first."""
+    trees = {"other": other.resolve(), "this": REPO}
+    rows = [(m, w) for m in missions for w in ("calm", "gusty")]
+    runs: dict[tuple[str, str], dict[str, list[dict]]] = {}
+    for i in range(max(repeats, 1)):
+        for row in rows:
+            for which in ("other", "this") if i % 2 == 0 else ("this", "other"):
+                env = dict(os.environ, PYTHONPATH=str(trees[which]))
+                out = subprocess.run(
+                    [sys.executable, __file__, "--row", *row, "--seed", str(seed)],
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
+                fig = json.loads(out.stdout.strip().splitlines()[-1])
+                if Path(fig["flightsim"]) != trees[which] / "flightsim":
+                    raise RuntimeError(f"{which} run imported {fig['flightsim']}, not {trees[which]}")
+                runs.setdefault(row, {}).setdefault(which, []).append(fig)
+                print(f"  {which:5} {row[0]}/{row[1]}: CPU RTF {fig['cpu_rtf']:.1f}", flush=True)
+    print(
+        f"\nReal-time factor, {other} (other) vs {REPO} (this), seed {seed}, NLOS on, no camera; best of "
+        f"{max(repeats, 1)} interleaved runs per tree (CPU RTF: simulated s per CPU s of the loop)"
+    )
+    hdr = (
+        f"{'mission':7} {'wind':6} {'CPU RTF other':>13} {'this':>6} {'ratio':>6} {'RTF other':>10} "
+        f"{'this':>6} {'track m other/this':>19} {'est3D m other/this':>19} {'MPC med ms o/t':>15} "
+        f"{'p99 ms o/t':>12}"
+    )
+    print(hdr)
+    print("-" * len(hdr))
+    for (mission, wind), d in runs.items():
+        o, t = d["other"], d["this"]
+        co, ct = max(f["cpu_rtf"] for f in o), max(f["cpu_rtf"] for f in t)
+        wo, wt = max(f["rtf"] for f in o), max(f["rtf"] for f in t)
+        print(
+            f"{mission:7} {wind:6} {co:13.1f} {ct:6.1f} {ct / co:6.2f} {wo:10.1f} {wt:6.1f} "
+            f"{o[0]['track']:9.4f}/{t[0]['track']:<9.4f} {o[0]['est3d']:9.4f}/{t[0]['est3d']:<9.4f} "
+            f"{o[0]['mpc_med']:7.3f}/{t[0]['mpc_med']:<7.3f} {o[0]['mpc_p99']:5.2f}/{t[0]['mpc_p99']:<6.2f}"
+        )
 
 
 def delayed_update_table(seed: int, repeats: int) -> None:

@@ -83,6 +83,12 @@ class AttitudeController:
         self._mix_yaw = mix[:, 3]
         if np.ptp(self._mix_thrust) > 1e-9 * abs(self._mix_thrust).max():
             raise ValueError("the mixer assumes the collective thrust spreads equally over the rotors")
+        # The mixer's columns as Python floats: `_mix` runs at the attitude rate on 6-vectors, where a numpy
+        # call costs more than the arithmetic it does.
+        self._mix_t0 = float(self._mix_thrust[0])
+        self._mix_roll = tuple(self._mix_rp[:, 0].tolist())
+        self._mix_pitch = tuple(self._mix_rp[:, 1].tolist())
+        self._mix_yaw_py = tuple(self._mix_yaw.tolist())
         self._u_max = vehicle.max_rotor_speed_radps**2
         self._max_thrust = vehicle.max_thrust_n
         self._max_tilt = math.radians(cfg.max_tilt_deg)
@@ -168,34 +174,47 @@ class AttitudeController:
         return px, py, pz
 
     def _mix(self, thrust: float, tau: tuple[float, float, float]) -> F64:
+        # Plain floats over the six rotors (same operations, in the same order, as the matrix form
+        # u = u_t + M_rp τ_rp + k M_yaw τ_z): this runs at the attitude rate.
         u_max = self._u_max
-        u_t = float(self._mix_thrust[0]) * thrust  # same for every rotor (checked in __init__)
-        u_rp = self._mix_rp @ np.array(tau[:2])
-        u_yaw = self._mix_yaw * tau[2]
+        u_t = self._mix_t0 * thrust  # same for every rotor (checked in __init__)
+        t_roll, t_pitch, t_yaw = tau
+        u_rp = [a * t_roll + b * t_pitch for a, b in zip(self._mix_roll, self._mix_pitch)]
+        u_yaw = [m * t_yaw for m in self._mix_yaw_py]
         saturated = False
-        spread = float(u_rp.max() - u_rp.min())
+        rp_max, rp_min = max(u_rp), min(u_rp)
+        spread = rp_max - rp_min
         if spread > u_max:
-            u_rp *= u_max / spread
+            scale = u_max / spread
+            u_rp = [u * scale for u in u_rp]
+            rp_max, rp_min = max(u_rp), min(u_rp)
             saturated = True
-        top = u_t + float(u_rp.max())
+        top = u_t + rp_max
         if top > u_max:  # give up collective thrust to keep roll/pitch authority
             u_t -= top - u_max
             saturated = True
-        low = u_t + float(u_rp.min())
+        low = u_t + rp_min
         if low < 0.0:  # near zero power: scale roll/pitch torque down rather than add thrust
-            neg = u_rp < 0.0
-            u_rp *= min(1.0, float(np.min(u_t / -u_rp[neg])))
+            scale = min(1.0, min(u_t / -u for u in u_rp if u < 0.0))
+            u_rp = [u * scale for u in u_rp]
             saturated = True
-        base = u_t + u_rp
+        base = [u_t + u for u in u_rp]
         # Largest fraction of the yaw torque that fits in the remaining headroom of every rotor.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            room = np.where(u_yaw > 0.0, (u_max - base) / u_yaw, np.where(u_yaw < 0.0, -base / u_yaw, np.inf))
-        k_yaw = min(1.0, max(0.0, float(room.min())))
+        room = math.inf
+        for b, y in zip(base, u_yaw):
+            if y > 0.0:
+                room = min(room, (u_max - b) / y)
+            elif y < 0.0:
+                room = min(room, -b / y)
+        k_yaw = min(1.0, max(0.0, room))
         if k_yaw < 1.0:
             saturated = True
         self.saturated = saturated
-        u = np.clip(base + k_yaw * u_yaw, 0.0, u_max)
-        return np.sqrt(u)
+        out = []
+        for b, y in zip(base, u_yaw):
+            u = b + k_yaw * y
+            out.append(math.sqrt(0.0 if u < 0.0 else (u_max if u > u_max else u)))
+        return np.array(out)
 
 
 def _angle_of(world_from_body: F64, axis: str) -> float:

@@ -108,6 +108,7 @@ N_CORE = 15
 _XP, _XV, _XR, _XBG, _XBA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), slice(18, 21)
 _NX_CORE = 21
 _EV_RANGE, _EV_ZUPT, _EV_INFLATE, _EV_HEIGHT = 0, 1, 2, 3
+_F_BLOCKS = ((V_, TH_), (V_, BA_), (TH_, TH_))  # the blocks of F that change with every IMU sample
 
 
 class NotInitialisedError(RuntimeError):
@@ -291,6 +292,7 @@ class Eskf:
     def __init__(self, cfg: EskfConfig, anchors_m: ArrayLike, initial_yaw_rad: float | None = None) -> None:
         self.cfg = cfg
         self._anchors = np.asarray(anchors_m, dtype=float).reshape(-1, 3)
+        self._anchors_py: list[tuple[float, ...]] = [tuple(a) for a in self._anchors.tolist()]
         self._n_anchor = len(self._anchors)
         self._aug = cfg.estimate_range_biases
         self._ne = N_CORE + (self._n_anchor if self._aug else 0)
@@ -317,6 +319,13 @@ class Eskf:
         self._f = np.zeros((n, n))
         self._f[P_, V_] = np.eye(3)
         self._f[TH_, BG_] = -np.eye(3)
+        # Flat indices of F's attitude-dependent blocks δv/δθ, δv/δb_a, δθ/δθ, each row-major.
+        self._f_idx = np.concatenate(
+            [
+                (np.arange(r.start, r.stop)[:, None] * n + np.arange(c.start, c.stop)).ravel()
+                for r, c in _F_BLOCKS
+            ]
+        )
 
         # Ring buffer indexed by a monotonic step counter k (slot k % size).
         size = max(int(math.ceil(cfg.buffer_s * cfg.imu_rate_hz)) + 2, 4)
@@ -346,7 +355,11 @@ class Eskf:
         self._rest_detection = cfg.zero_velocity_before_take_off or cfg.zero_velocity_after_landing
         self._quiet_windows = 0
         self._z_start = 0.0
-        self._still: deque[ImuSample] = deque(maxlen=max(int(round(cfg.zupt_period_s * cfg.imu_rate_hz)), 2))
+        # Running sums (specific force xyz, rate xyz) over the current rest-test window, as Python floats: the
+        # window is summed in arrival order and divided by its length, as np.mean over the samples does.
+        self._still_len = max(int(round(cfg.zupt_period_s * cfg.imu_rate_hz)), 2)
+        self._still_n = 0
+        self._still_sum = [0.0] * 6
 
     # ------------------------------------------------------------------------------------------ interface
     @property
@@ -377,16 +390,18 @@ class Eskf:
         d = dst % self._size
         self._events[d].clear()
         self._lin[d].clear()
-        self._gyro[d] = imu.gyro_radps
-        self._acc[d] = imu.accel_mps2
-        self._imu_py[d] = (*self._gyro[d].tolist(), *self._acc[d].tolist())
+        gyro = np.asarray(imu.gyro_radps, dtype=float).tolist()
+        acc = np.asarray(imu.accel_mps2, dtype=float).tolist()
+        self._gyro[d] = gyro
+        self._acc[d] = acc
+        self._imu_py[d] = (*gyro, *acc)
         self._t[d] = imu.t
         self._step(src, dst)
         self._head = dst
         self._oldest = max(self._oldest, dst - self._size + 1)
         self.stats.propagations += 1
         if self._rest_detection:
-            self._rest_detector(imu)
+            self._rest_detector(gyro, acc)
 
     def update_range(self, meas: RangeMeasurement) -> bool:
         """Fuse one range at its measurement time. False when gated out (or older than the buffer)."""
@@ -406,7 +421,7 @@ class Eskf:
                 self.stats.stale += 1
                 return False
             self._ensure(k)
-            dt_extra = meas.t - self._t[k % self._size]
+            dt_extra = meas.t - float(self._t[k % self._size])  # a Python float: scalar maths below
         else:
             k = self._head
             self._ensure(k)
@@ -447,7 +462,7 @@ class Eskf:
         h_row = np.zeros(self._ne)
         h_row[2] = 1.0
         self._lin[s].append([h_row, pht, s_inn, nu])
-        p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
+        p_cov -= (pht[:, None] * pht) * (1.0 / s_inn)
         self._inject(s, pht * (nu / s_inn))
         return True
 
@@ -539,13 +554,14 @@ class Eskf:
         # F's attitude-dependent blocks: δv̇ = −R [ā]x δθ − R δb_a, δθ̇ = −[ω̄]x δθ − δb_g.
         amx, amy, amz = 0.5 * (a0x + a1x), 0.5 * (a0y + a1y), 0.5 * (a0z + a1z)
         f = self._f
-        f[V_, TH_] = (
-            (r02 * amy - r01 * amz, r00 * amz - r02 * amx, r01 * amx - r00 * amy),
-            (r12 * amy - r11 * amz, r10 * amz - r12 * amx, r11 * amx - r10 * amy),
-            (r22 * amy - r21 * amz, r20 * amz - r22 * amx, r21 * amx - r20 * amy),
-        )
-        f[V_, BA_] = ((-r00, -r01, -r02), (-r10, -r11, -r12), (-r20, -r21, -r22))
-        f[TH_, TH_] = ((0.0, wz, -wy), (-wz, 0.0, wx), (wy, -wx, 0.0))
+        # One scatter into the three blocks (row-major within each; see `_F_BLOCKS`).
+        f.put(self._f_idx, (
+            r02 * amy - r01 * amz, r00 * amz - r02 * amx, r01 * amx - r00 * amy,
+            r12 * amy - r11 * amz, r10 * amz - r12 * amx, r11 * amx - r10 * amy,
+            r22 * amy - r21 * amz, r20 * amz - r22 * amx, r21 * amx - r20 * amy,
+            -r00, -r01, -r02, -r10, -r11, -r12, -r20, -r21, -r22,
+            0.0, wz, -wy, -wz, 0.0, wx, wy, -wx, 0.0,
+        ))  # fmt: skip
         phi, qd = self._discretise(f, self._q, dt)
         self._phi[d] = phi
         pn = phi @ self._p[s] @ phi.T
@@ -600,21 +616,22 @@ class Eskf:
         x = self._x[s]
         p_cov = self._p[s]
         j = meas.anchor_id
-        e = x[_XP] + dt_extra * x[_XV] - self._anchors[j]
-        dist = math.sqrt(float(e @ e))
+        # The tag position at the measurement time and the line of sight on Python floats (3-vectors).
+        px, py, pz, vx, vy, vz = x[:6].tolist()
+        ax, ay, az = self._anchors_py[j]
+        ex, ey, ez = px + dt_extra * vx - ax, py + dt_extra * vy - ay, pz + dt_extra * vz - az
+        dist = math.sqrt(ex * ex + ey * ey + ez * ez)
         if dist < 1e-6:
             return False
-        u = e / dist
+        ux, uy, uz = ex / dist, ey / dist, ez / dist
         pred = dist + (x[_NX_CORE + j] if self._aug else 0.0)
-        # P Hᵀ with H = [uᵀ, Δt uᵀ, 0, 0, 0, (1 at the anchor's bias)] — only a few non-zeros.
-        pht = p_cov[:, P_] @ u
-        if dt_extra != 0.0:
-            pht += dt_extra * (p_cov[:, V_] @ u)
+        # H = [uᵀ, Δt uᵀ, 0, 0, 0, (1 at the anchor's bias)]: only its first six entries and the bias one are
+        # non-zero, so P Hᵀ and H P Hᵀ use those columns of P alone.
+        h_pv = np.array((ux, uy, uz, dt_extra * ux, dt_extra * uy, dt_extra * uz))
+        pht = p_cov[:, :6] @ h_pv
         if self._aug:
             pht += p_cov[:, N_CORE + j]
-        hph = float(u @ pht[P_])
-        if dt_extra != 0.0:
-            hph += dt_extra * float(u @ pht[V_])
+        hph = float(h_pv @ pht[:6])
         if self._aug:
             hph += float(pht[N_CORE + j])
         sigma = cfg.range_sigma_m if cfg.range_sigma_m is not None else meas.sigma_m
@@ -635,15 +652,13 @@ class Eskf:
         if not accepted:
             return False
         h_row = np.zeros(self._ne)
-        h_row[P_] = u
-        if dt_extra != 0.0:
-            h_row[V_] = dt_extra * u
+        h_row[:6] = h_pv
         if self._aug:
             h_row[N_CORE + j] = 1.0
         self._lin[s].append([h_row, pht, s_inn, nu])
         dx = pht * (nu / s_inn)
         # outer(pht, pht)/S rather than outer(K, pht): bit-exactly symmetric, so no symmetrising needed.
-        p_cov -= np.outer(pht, pht) * (1.0 / s_inn)
+        p_cov -= (pht[:, None] * pht) * (1.0 / s_inn)
         self._inject(s, dx)
         return True
 
@@ -685,7 +700,7 @@ class Eskf:
                 a = a - pht * (c / s_ev)
                 nu_z -= c * nu_ev / s_ev
                 s_z -= c * c / s_ev
-            self._p[s] -= np.outer(a, a) * (1.0 / s_z)
+            self._p[s] -= (a[:, None] * a) * (1.0 / s_z)
             self._inject(s, a * (nu_z / s_z))
         self.stats.carried_steps += head - k
         return True
@@ -742,20 +757,31 @@ class Eskf:
             self._p[s] = g @ p_cov @ g.T
 
     # ---------------------------------------------------------------------------------- on the ground
-    def _rest_detector(self, imu: ImuSample) -> None:
-        """Zero-velocity updates while the vehicle rests on the ground (see module docstring)."""
+    def _rest_detector(self, gyro: list[float], acc: list[float]) -> None:
+        """Zero-velocity updates while the vehicle rests on the ground (see module docstring). Fed the
+        IMU sample as Python floats: this runs at the IMU rate for a test every `zupt_period_s`."""
         cfg = self.cfg
-        self._still.append(imu)
-        if len(self._still) < self._still.maxlen:
+        sums = self._still_sum
+        sums[0] += acc[0]
+        sums[1] += acc[1]
+        sums[2] += acc[2]
+        sums[3] += gyro[0]
+        sums[4] += gyro[1]
+        sums[5] += gyro[2]
+        self._still_n += 1
+        if self._still_n < self._still_len:
             return
         s = self._head % self._size
         x = self._x[s]
-        f_mean = np.mean([m.accel_mps2 for m in self._still], axis=0) - x[_XBA]
-        w_mean = np.mean([m.gyro_radps for m in self._still], axis=0) - x[_XBG]
-        self._still.clear()
+        n = self._still_n
+        bgx, bgy, bgz, bax, bay, baz = x[_XBG.start : _XBA.stop].tolist()
+        fx, fy, fz = sums[0] / n - bax, sums[1] / n - bay, sums[2] / n - baz
+        wx, wy, wz = sums[3] / n - bgx, sums[4] / n - bgy, sums[5] / n - bgz
+        self._still_sum = [0.0] * 6
+        self._still_n = 0
         quiet = (
-            abs(float(np.linalg.norm(f_mean)) - cfg.gravity_mps2) <= cfg.motion_accel_mps2
-            and float(np.linalg.norm(w_mean)) <= cfg.motion_gyro_radps
+            abs(math.sqrt(fx * fx + fy * fy + fz * fz) - cfg.gravity_mps2) <= cfg.motion_accel_mps2
+            and math.sqrt(wx * wx + wy * wy + wz * wz) <= cfg.motion_gyro_radps
         )
         if not quiet:
             self._on_ground = False

@@ -79,6 +79,8 @@ class Imu:
         self._sigma_accel = cfg.accel_noise_density / math.sqrt(dt)
         self._turn_on_gyro = rng.normal(0.0, cfg.gyro_turn_on_bias_sigma, 3)
         self._turn_on_accel = rng.normal(0.0, cfg.accel_turn_on_bias_sigma, 3)
+        self._turn_on_gyro_py = tuple(self._turn_on_gyro.tolist())
+        self._turn_on_accel_py = tuple(self._turn_on_accel.tolist())
         self._drift_gyro = np.zeros(3)
         self._drift_accel = np.zeros(3)
         self._g_world = np.array([0.0, 0.0, -cfg.gravity_mps2])
@@ -101,9 +103,11 @@ class Imu:
             self._coeffs = (dg, sg, da, sa)
             self._coeff_dt = dt
         dg, sg, da, sa = self._coeffs
-        w = self._rng.standard_normal(6)
-        self._drift_gyro = dg * self._drift_gyro + sg * w[:3]
-        self._drift_accel = da * self._drift_accel + sa * w[3:]
+        w0, w1, w2, w3, w4, w5 = self._rng.standard_normal(6).tolist()
+        gx, gy, gz = self._drift_gyro.tolist()
+        ax, ay, az = self._drift_accel.tolist()
+        self._drift_gyro = np.array([dg * gx + sg * w0, dg * gy + sg * w1, dg * gz + sg * w2])
+        self._drift_accel = np.array([da * ax + sa * w3, da * ay + sa * w4, da * az + sa * w5])
 
     def measure(self, state: BodyState) -> ImuSample:
         """One IMU sample at `state.t`. The bias drifts over the time since the previous call."""
@@ -112,9 +116,22 @@ class Imu:
         if self._t_last is not None:
             self._advance_biases(state.t - self._t_last)
         self._t_last = state.t
-        n = self._rng.standard_normal(6)
-        r = state.world_from_body
-        f_body = r.T @ (state.acceleration_mps2 - self._g_world)
-        gyro = state.omega_body_radps + self._turn_on_gyro + self._drift_gyro + self._sigma_gyro * n[:3]
-        accel = f_body + self._turn_on_accel + self._drift_accel + self._sigma_accel * n[3:]
+        # Python floats throughout: numpy calls on 3-vectors cost more than the arithmetic, at the IMU rate.
+        n0, n1, n2, n3, n4, n5 = self._rng.standard_normal(6).tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.world_from_body.tolist()
+        gx, gy, gz = self._g_world.tolist()
+        ax, ay, az = state.acceleration_mps2.tolist()
+        ax, ay, az = ax - gx, ay - gy, az - gz
+        # Specific force in body axes, Rᵀ (a − g).
+        fx = r00 * ax + r10 * ay + r20 * az
+        fy = r01 * ax + r11 * ay + r21 * az
+        fz = r02 * ax + r12 * ay + r22 * az
+        wx, wy, wz = state.omega_body_radps.tolist()
+        tgx, tgy, tgz = self._turn_on_gyro_py
+        tax, tay, taz = self._turn_on_accel_py
+        dgx, dgy, dgz = self._drift_gyro.tolist()
+        dax, day, daz = self._drift_accel.tolist()
+        sg, sa = self._sigma_gyro, self._sigma_accel
+        gyro = np.array([wx + tgx + dgx + sg * n0, wy + tgy + dgy + sg * n1, wz + tgz + dgz + sg * n2])
+        accel = np.array([fx + tax + dax + sa * n3, fy + tay + day + sa * n4, fz + taz + daz + sa * n5])
         return ImuSample(t=state.t, gyro_radps=gyro, accel_mps2=accel)

@@ -61,7 +61,6 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import ConfigError
-from aerial_common.frames import rot_z, wrap_angle
 from flightsim.interfaces import AttitudeCommand, NavEstimate, Reference
 
 F64 = NDArray[np.float64]
@@ -302,8 +301,10 @@ class _Condensed:
 class _DisturbanceObserver:
     """Steady-state Kalman filter on s = (p, v, φ, θ, d_xyz, d_φ, d_θ) in the heading frame of each step.
 
-    p, v and d_xyz are stored in the site frame between steps (the wind is fixed to the site), so a yaw turn
-    does not carry the disturbance round with the body."""
+    Between steps the state is kept in the heading frame of the last step together with that heading, and
+    the prediction is rotated into the new heading frame: p, v and d_xyz stay fixed to the site (the wind
+    is), so a yaw turn does not carry the disturbance round with the body. `state_site` reads it in the
+    site frame."""
 
     def __init__(self, cfg: MpcConfig, a: F64, b: F64, e: F64, period_s: float) -> None:
         ns = NX + NW
@@ -339,8 +340,14 @@ class _DisturbanceObserver:
         self._c = c
         self._d_max = cfg.max_disturbance_mps2
         self._datt_max = cfg.max_attitude_disturbance_radps
-        self.state_site = np.zeros(ns)  # p, v, d_xyz in the site frame; attitude parts as they are
+        self.state_heading = np.zeros(ns)  # in the heading frame of the last step
+        self.heading = (1.0, 0.0)  # that heading as (cos ψ, sin ψ)
         self.initialised = False
+
+    @property
+    def state_site(self) -> F64:
+        """The state with p, v and d_xyz in the site frame; attitude parts as they are."""
+        return np.array(self._rotate(self.state_heading.tolist(), *self.heading))
 
     def _matrices(self, dt: float) -> tuple[F64, F64]:
         key = round(dt, 6)
@@ -352,38 +359,53 @@ class _DisturbanceObserver:
         return hit
 
     @staticmethod
-    def _rotate(s: F64, rot: F64) -> F64:
-        """Rotate the vector parts (p, v, d_xyz) of s; roll, pitch and d_φ, d_θ are frame-free here."""
-        out = s.copy()
-        out[0:3] = rot @ s[0:3]
-        out[3:6] = rot @ s[3:6]
-        out[8:11] = rot @ s[8:11]
+    def _rotate(s: list[float], c: float, sn: float) -> list[float]:
+        """Rotate the vector parts (p, v, d_xyz) of s about z by the angle of (cos, sin) = (c, sn); roll,
+        pitch and d_φ, d_θ are frame-free here. On Python floats: the frames differ by a yaw only, and a
+        numpy call on a 3-vector costs more than these few products."""
+        out = list(s)
+        for i in (0, 3, 8):
+            x, y = s[i], s[i + 1]
+            out[i] = c * x - sn * y
+            out[i + 1] = sn * x + c * y
         return out
 
-    def reset(self, y_site: F64) -> None:
-        self.state_site[:] = 0.0
-        self.state_site[:NY] = y_site
+    def reset(self, y_heading: F64, heading: tuple[float, float]) -> None:
+        """Start from the measurement y (p, v, φ, θ), given in the heading frame `heading` (cos ψ, sin ψ),
+        with zero disturbances."""
+        self.state_heading[:] = 0.0
+        self.state_heading[:NY] = y_heading
+        self.heading = heading
         self.initialised = True
 
-    def step(self, dt: float, u_prev: F64, site_from_prev: F64, y_site: F64, site_from_heading: F64) -> None:
-        """Predict over dt with the input applied in the previous heading frame, then correct with y."""
+    def step(self, dt: float, u_prev: F64, y_heading: F64, heading: tuple[float, float]) -> None:
+        """Predict over dt with the input applied in the previous heading frame, then correct with the
+        measurement y (p, v, φ, θ) given in the current heading frame `heading` (cos ψ, sin ψ)."""
         ad, bd = self._matrices(dt)
-        s_prev = self._rotate(self.state_site, site_from_prev.T)
-        s_pred = self._rotate(ad @ s_prev + bd @ u_prev, site_from_prev)
-        s_h = self._rotate(s_pred, site_from_heading.T)
-        y_h = self._rotate(np.concatenate([y_site, np.zeros(NW)]), site_from_heading.T)[:NY]
-        s_h = s_h + self.gain @ (y_h - self._c @ s_h)
-        d = s_h[8:11]
-        norm = float(np.linalg.norm(d))
+        cp, sp = self.heading
+        c, sn = heading
+        s_pred = (ad @ self.state_heading + bd @ u_prev).tolist()
+        # From the previous heading frame to the current one: a rotation by ψ_prev − ψ.
+        s_h = np.array(self._rotate(s_pred, cp * c + sp * sn, sp * c - cp * sn))
+        s_h += self.gain @ (y_heading - s_h[:NY])
+        dx, dy, dz = s_h[8:11].tolist()
+        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if norm > self._d_max:
-            s_h[8:11] = d * (self._d_max / norm)
-        s_h[11:13] = np.clip(s_h[11:13], -self._datt_max, self._datt_max)
-        self.state_site = self._rotate(s_h, site_from_heading)
+            s_h[8:11] *= self._d_max / norm
+        lim = self._datt_max
+        s_h[11:13] = np.minimum(np.maximum(s_h[11:13], -lim), lim)
+        self.state_heading = s_h
+        self.heading = heading
 
-    def disturbance_heading(self, site_from_heading: F64) -> F64:
-        w = self.state_site[NX:].copy()
-        w[0:3] = site_from_heading.T @ w[0:3]
-        return w
+    def disturbance_heading(self, heading: tuple[float, float]) -> F64:
+        """(d_xyz in the heading frame `heading` = (cos ψ, sin ψ), d_φ, d_θ)."""
+        if heading == self.heading:
+            return self.state_heading[NX:].copy()
+        cp, sp = self.heading
+        c, sn = heading
+        cr, sr = cp * c + sp * sn, sp * c - cp * sn  # rotation by ψ_state − ψ
+        dx, dy, dz, d_roll, d_pitch = self.state_heading[NX:].tolist()
+        return np.array([cr * dx - sr * dy, sr * dx + cr * dy, dz, d_roll, d_pitch])
 
 
 def _rpy(world_from_body: F64) -> tuple[float, float, float]:
@@ -451,6 +473,18 @@ class LinearMpc:
         self._m_ss_inv = np.linalg.inv(m_ss)
         self._a_ss_pv = a[3:8, 0:6]
         self._e_ss = e[3:8, :]
+        # The same targets as one linear map per horizon sample, in row form: [x_ref; u_ref]ᵀ (11) =
+        # [p_h, v_h, a_h]ᵀ (9) · W + bᵀ(w), with b(w) = −M⁻¹ E w on the (φ, θ, u) part.
+        k_ss = np.vstack([-self._a_ss_pv.T, np.eye(3, 5)]) @ self._m_ss_inv.T  # (9, 5)
+        self._w_targets = np.hstack([np.eye(9, 6), k_ss])  # (9, 11)
+        self._b_targets = np.zeros((NW, NX + NU))
+        self._b_targets[:, 6:] = -(self._m_ss_inv @ self._e_ss).T  # bᵀ = wᵀ · this
+        self._horizon_s = cfg.dt_s * np.arange(n + 1)
+        # blockdiag(Rz(ψ̂), Rz(ψ̂), Rz(ψ̂)) for rows [p, v, a]; its xy entries are written each step.
+        self._rot9 = np.eye(9)
+        self._rot9_idx = np.array(
+            [[9 * (i + r) + i + k for r, k in ((0, 0), (0, 1), (1, 0), (1, 1))] for i in (0, 3, 6)]
+        ).ravel()
 
         self._observer = _DisturbanceObserver(cfg, a, b, e, self.period_s)
 
@@ -483,7 +517,6 @@ class LinearMpc:
         self.stats = MpcStats()
         self._u_prev = np.zeros(NU)
         self._yaw_cmd: float | None = None
-        self._heading_prev = np.eye(3)
         self._t_last: float | None = None
         self._last_cmd: AttitudeCommand | None = None
         self._last_x0 = np.zeros(NX)
@@ -530,27 +563,28 @@ class LinearMpc:
         cfg = self.cfg
         n = cfg.horizon_steps
 
-        roll, pitch, yaw = _rpy(estimate.world_from_body)
-        site_from_heading = rot_z(float(yaw))
-        heading_from_site = site_from_heading.T
-        y_site = np.concatenate([estimate.position_m, estimate.velocity_mps, [roll, pitch]])
+        wfb = estimate.world_from_body
+        roll, pitch, yaw = _rpy(wfb)
+        heading = (math.cos(yaw), math.sin(yaw))  # site_from_heading = Rz(ψ̂)
+        c, sn = heading
+        px, py, pz = estimate.position_m.tolist()
+        vx, vy, vz = estimate.velocity_mps.tolist()
+        x0 = np.array(
+            [c * px + sn * py, -sn * px + c * py, pz, c * vx + sn * vy, -sn * vx + c * vy, vz, roll, pitch]
+        )
 
         obs = self._observer
         if cfg.use_disturbance_observer:
             if not obs.initialised:
-                obs.reset(y_site)
+                obs.reset(x0, heading)
             else:
-                obs.step(dt_since, self._u_prev, self._heading_prev, y_site, site_from_heading)
-            w = obs.disturbance_heading(site_from_heading)
+                obs.step(dt_since, self._u_prev, x0, heading)
+            w = obs.disturbance_heading(heading)
         else:
             w = np.zeros(NW)
-        self._heading_prev = site_from_heading
-
-        p_h = heading_from_site @ estimate.position_m
-        x0 = np.concatenate([p_h, heading_from_site @ estimate.velocity_mps, [roll, pitch]])
 
         # Reference over the horizon, in the heading frame, and its quasi-steady targets.
-        ts = t + cfg.dt_s * np.arange(n + 1)
+        ts = t + self._horizon_s
         sample_many = getattr(reference, "sample_many", None)
         if sample_many is not None:  # one vectorised call: 20× cheaper than sampling point by point
             many = sample_many(ts)
@@ -566,22 +600,18 @@ class LinearMpc:
             vel_s = np.array([s.velocity_mps for s in samples])
             acc_s = np.array([s.acceleration_mps2 for s in samples])
             yaw0 = samples[0].yaw_rad
-        p_ref = heading_from_site @ pos_s.T  # (3, N+1)
-        v_ref = heading_from_site @ vel_s.T
-        a_ref = heading_from_site @ acc_s.T
-        rhs = np.vstack([a_ref, np.zeros((2, n + 1))])
-        rhs -= self._a_ss_pv @ np.vstack([p_ref, v_ref])
-        rhs -= (self._e_ss @ w)[:, None]
-        z = self._m_ss_inv @ rhs  # rows φ, θ, u_φ, u_θ, a_z
-        x_ref = np.vstack([p_ref, v_ref, z[0:2]])  # (8, N+1)
-        u_ref = z[2:5]  # (3, N+1)
+        # Rows k = 0..N of [p_h, v_h, a_h] (each row vector times Rz(ψ̂) is Rz(ψ̂)ᵀ times the column).
+        self._rot9.put(self._rot9_idx, (c, -sn, sn, c) * 3)
+        pva_h = np.concatenate((pos_s, vel_s, acc_s), axis=1) @ self._rot9
+        targets = pva_h @ self._w_targets
+        targets += w @ self._b_targets  # (N+1, 11): x_ref (8) | u_ref (3)
 
         par = self._par
         qd = self._qp_data
         par[qd.i_x0] = x0
         par[qd.i_w] = w
-        par[qd.i_xr] = x_ref[:, 1:].T.ravel()
-        par[qd.i_ur] = u_ref[:, :n].T.ravel()
+        par[qd.i_xr] = targets[1:, :NX].ravel()
+        par[qd.i_ur] = targets[:n, NX:].ravel()
         par[qd.i_up] = self._u_prev
 
         t0 = time.perf_counter()
@@ -589,48 +619,62 @@ class LinearMpc:
         self._qp.update(q=self._q)
         res = self._qp.solve(raise_error=False)
         self.stats.solve_times_s.append(time.perf_counter() - t0)
-        status = int(res.info.status_val)
-        self.stats.iterations.append(int(res.info.iter))
-        self.stats.last_status = str(res.info.status)
+        info = res.info
+        status = int(info.status_val)
+        self.stats.iterations.append(int(info.iter))
+        self.stats.last_status = str(info.status)
         self.stats.updates += 1
         ok = status in _OK_STATUS or (cfg.accept_inaccurate and status == _INACCURATE_STATUS)
         u_all = res.x
-        if ok and np.all(np.isfinite(u_all)):
-            u0 = np.clip(u_all[:NU], self.u_min, self.u_max)
-            self._last_u = np.clip(u_all, self._lb, self._ub)
+        if ok and np.isfinite(u_all).all():
+            # Clipped as np.clip does (its Python wrapper costs more than the two ufuncs).
+            self._last_u = np.minimum(np.maximum(u_all, self._lb), self._ub)
+            u0 = self._last_u[:NU].copy()
         else:
             self.stats.fallbacks += 1
-            xi = np.concatenate([x0 - x_ref[:, 0], self._u_prev - u_ref[:, 0]])
-            u0 = np.clip(u_ref[:, 0] - self.k_lqr @ xi, self.u_min, self.u_max)
+            x_ref0, u_ref0 = targets[0, :NX], targets[0, NX:]
+            xi = np.concatenate([x0 - x_ref0, self._u_prev - u_ref0])
+            u0 = np.minimum(np.maximum(u_ref0 - self.k_lqr @ xi, self.u_min), self.u_max)
             self._last_u = np.tile(u0, n)
         self._last_x0, self._last_w = x0, w
         self._u_prev = u0
 
-        cmd = self._command(u0, float(yaw), estimate.world_from_body, float(yaw0))
+        cmd = self._command(u0, yaw, float(wfb[2, 2]), float(yaw0))
         self._last_cmd = cmd
         return cmd
 
-    def _command(self, u0: F64, yaw_est: float, world_from_body: F64, yaw_ref: float) -> AttitudeCommand:
+    def _command(self, u0: F64, yaw_est: float, cos_tilt_est: float, yaw_ref: float) -> AttitudeCommand:
+        """`cos_tilt_est`: R₂₂ of the estimated attitude, cos φ̂ cos θ̂. Plain floats (wrap_angle's
+        arithmetic written out): this runs at the control rate on 3-vectors."""
         cfg = self.cfg
         if self._yaw_cmd is None:
             self._yaw_cmd = yaw_est
         step = cfg.max_yaw_rate_radps * self.period_s
-        err = float(wrap_angle(yaw_ref - self._yaw_cmd))
-        self._yaw_cmd = float(wrap_angle(self._yaw_cmd + min(max(err, -step), step)))
+        err = _wrap(yaw_ref - self._yaw_cmd)
+        self._yaw_cmd = _wrap(self._yaw_cmd + min(max(err, -step), step))
 
         # Thrust direction chosen in the estimated-heading frame, re-expressed in the commanded-yaw frame.
-        roll_c, pitch_c = float(u0[0]), float(u0[1])
-        b_h = np.array(
-            [math.sin(pitch_c) * math.cos(roll_c), -math.sin(roll_c), math.cos(pitch_c) * math.cos(roll_c)]
+        roll_c, pitch_c, a_z = u0.tolist()
+        bx, by, bz = (
+            math.sin(pitch_c) * math.cos(roll_c),
+            -math.sin(roll_c),
+            math.cos(pitch_c) * math.cos(roll_c),
         )
-        b_c = rot_z(yaw_est - self._yaw_cmd) @ b_h
-        roll_out = -math.asin(max(-1.0, min(1.0, b_c[1])))
-        pitch_out = math.atan2(b_c[0], b_c[2])
+        d_yaw = yaw_est - self._yaw_cmd
+        cd, sd = math.cos(d_yaw), math.sin(d_yaw)
+        bcx, bcy = cd * bx - sd * by, sd * bx + cd * by  # Rz(ψ̂ − ψ_cmd) b_h
+        roll_out = -math.asin(max(-1.0, min(1.0, bcy)))
+        pitch_out = math.atan2(bcx, bz)
         lim = cfg.max_tilt_rad
         roll_out = min(max(roll_out, -lim), lim)
         pitch_out = min(max(pitch_out, -lim), lim)
 
-        cos_tilt = max(float(world_from_body[2, 2]), self._cos2_tilt)  # cos φ̂ cos θ̂, bounded as a_z is
-        thrust = self.mass_kg * (self.gravity + float(u0[2])) / cos_tilt
+        cos_tilt = max(cos_tilt_est, self._cos2_tilt)  # cos φ̂ cos θ̂, bounded as a_z is
+        thrust = self.mass_kg * (self.gravity + a_z) / cos_tilt
         thrust = min(max(thrust, self.thrust_limits_n[0]), self.thrust_limits_n[1])
         return AttitudeCommand(roll_rad=roll_out, pitch_rad=pitch_out, yaw_rad=self._yaw_cmd, thrust_n=thrust)
+
+
+def _wrap(a: float) -> float:
+    """aerial_common.frames.wrap_angle on a Python float (same arithmetic, no array round trip)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi

@@ -29,6 +29,7 @@ from flightsim.mission import MissionConfig
 from flightsim.mpc import LinearMpc
 from flightsim.planner import AgentPlan, MissionPlan, plan_mission
 from flightsim.structure import Structure, build_turbine
+from flightsim.trajectory import TrajectorySamples
 from flightsim.uwb import UwbRanging
 from flightsim.vehicle import Hexacopter
 from flightsim.wind import make_wind
@@ -185,12 +186,40 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
 class _ShiftedReference:
     """The plan's reference on the simulation clock (it starts when the agent is armed). After its end the
     reference keeps descending at `land_speed_mps` below the pad, as an autopilot's landing does, so the
-    vehicle touches down whatever small height offset its estimate has; touch-down then disarms it."""
+    vehicle touches down whatever small height offset its estimate has; touch-down then disarms it.
 
-    def __init__(self, reference, t0: float, land_speed_mps: float) -> None:  # noqa: ANN001 - any Reference
+    With `grid_s` (the loop's tick) a `SmoothTrajectory`-like reference is tabulated once on that grid:
+    the controller samples its horizon at loop ticks plus multiples of its prediction step, which are grid
+    points, so `sample_many` gathers rows instead of evaluating the piecewise polynomial at every control
+    step. Times off the grid (by more than 1 ns) are evaluated as before."""
+
+    def __init__(self, reference, t0: float, land_speed_mps: float, grid_s: float | None = None) -> None:  # noqa: ANN001
         self._ref = reference
         self._t0 = t0
         self._v = land_speed_mps
+        self._table: F64 | None = None
+        if grid_s is not None and hasattr(reference, "sample_many"):
+            self._tabulate(float(grid_s))
+
+    def _tabulate(self, grid_s: float) -> None:
+        duration = float(self._ref.duration_s)
+        ts = np.arange(int(duration / grid_s) + 2) * grid_s
+        ts = ts[ts <= duration]
+        # One extra row after the end: the reference clamps its position there and is at rest.
+        many = self._ref.sample_many(np.append(ts, duration + 1.0))
+        if not isinstance(many, TrajectorySamples):
+            return
+        self._grid_s, self._inv_grid, self._n_grid = grid_s, 1.0 / grid_s, len(ts)
+        self._table = np.column_stack(
+            [many.position_m, many.velocity_mps, many.acceleration_mps2, many.yaw_rad, many.yaw_rate_radps]
+        )
+
+    def _lookup(self, tau: F64) -> TrajectorySamples | None:
+        j = np.rint(tau * self._inv_grid)
+        if tau.size == 0 or j.min() < 0.0 or np.abs(tau - j * self._grid_s).max() > 1e-9:
+            return None
+        rows = self._table[np.minimum(j, self._n_grid).astype(np.intp)]
+        return TrajectorySamples(tau, rows[:, 0:3], rows[:, 3:6], rows[:, 6:9], rows[:, 9], rows[:, 10])
 
     @property
     def duration_s(self) -> float:
@@ -206,11 +235,13 @@ class _ShiftedReference:
         return dataclasses.replace(p, position_m=pos, velocity_mps=np.array([0.0, 0.0, -self._v]))
 
     def sample_many(self, ts):  # noqa: ANN001, ANN201
-        tau = np.asarray(ts) - self._t0
-        many = self._ref.sample_many(tau)
-        over = tau - self._ref.duration_s
-        if np.all(over <= 0.0):
+        tau = np.asarray(ts, dtype=float) - self._t0
+        many = self._lookup(tau) if self._table is not None else None
+        if many is None:
+            many = self._ref.sample_many(tau)
+        if tau.size == 0 or tau.max() <= self._ref.duration_s:
             return many
+        over = tau - self._ref.duration_s
         after = over > 0.0
         pos, vel = many.position_m.copy(), many.velocity_mps.copy()
         pos[after, 2] -= self._v * over[after]
@@ -272,7 +303,7 @@ def simulate(
                 est = a.ekf.estimate()
                 if a.t_start is None and t >= cfg.sim.ground_init_s:
                     a.t_start = t
-                    refs[a.name] = _ShiftedReference(a.plan.reference, t, LAND_SPEED_MPS)
+                    refs[a.name] = _ShiftedReference(a.plan.reference, t, LAND_SPEED_MPS, grid_s=dt)
                 if a.t_start is not None and not a.finished:
                     ref = refs[a.name]
                     a.command = a.mpc.update(t, est, ref)

@@ -138,7 +138,9 @@ class SmoothTrajectory:
 
     def _eval(self, ts: F64) -> F64:
         """(M, 12): smoothed [position, yaw], their rates, their second derivatives."""
-        tq = (np.clip(ts, 0.0, self._duration)[:, None] + self._h[None, :]).ravel()
+        # np.minimum/np.maximum rather than np.clip: the same values without clip's Python-level dispatch
+        # (this runs at the MPC rate).
+        tq = (np.minimum(np.maximum(ts, 0.0), self._duration)[:, None] + self._h).ravel()
         q = self._pp(tq).reshape(len(ts), 4, 12)
         # [x*B*B (from P2) | (x*B*B)' (from P1) | (x*B*B)'' (from x)]
         return (_SIGNS @ q) / (self.window_s[0] * self.window_s[1])
@@ -146,9 +148,11 @@ class SmoothTrajectory:
     def sample_many(self, ts: ArrayLike) -> TrajectorySamples:
         ts = np.atleast_1d(np.asarray(ts, dtype=float))
         comb = self._eval(ts)
-        inside = (ts >= 0.0) & (ts <= self._duration)
-        vel = np.where(inside[:, None], comb[:, 4:8], 0.0)
-        acc = np.where(inside[:, None], comb[:, 8:12], 0.0)
+        vel, acc = comb[:, 4:8], comb[:, 8:12]
+        if ts.size and (ts.min() < 0.0 or ts.max() > self._duration):  # at rest outside [0, duration]
+            outside = ((ts < 0.0) | (ts > self._duration))[:, None]
+            vel = np.where(outside, 0.0, vel)
+            acc = np.where(outside, 0.0, acc)
         return TrajectorySamples(
             t_s=ts,
             position_m=comb[:, 0:3],

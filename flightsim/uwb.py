@@ -25,6 +25,7 @@ earlier). The `nlos` flag of each range is ground truth for scoring; an estimato
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -85,6 +86,7 @@ class UwbRanging:
         self.cfg = cfg
         self._rng = rng
         self._anchors = cfg.anchors_array_m
+        self._anchors_py: list[tuple[float, ...]] = [tuple(a) for a in self._anchors.tolist()]
         self._n = len(self._anchors)
         self._bias_m = rng.normal(0.0, cfg.bias_sigma_m, self._n)
         self._scene = scene
@@ -110,18 +112,25 @@ class UwbRanging:
 
     def line_of_sight(self, position_m: ArrayLike, anchor_ids: ArrayLike | None = None) -> NDArray[np.bool_]:
         """True where the segment anchor→position is free of the structure (all anchors by default)."""
-        p = np.asarray(position_m, dtype=float)
-        ids = np.arange(self._n) if anchor_ids is None else np.asarray(anchor_ids, dtype=int)
-        if self._scene is None:
+        px, py, pz = np.asarray(position_m, dtype=float).tolist()
+        ids = range(self._n) if anchor_ids is None else np.asarray(anchor_ids, dtype=int).tolist()
+        if self._scene is None or len(ids) == 0:
             return np.ones(len(ids), dtype=bool)
-        a = self._anchors[ids]
-        rays = np.hstack([a, p[None, :] - a]).astype(np.float32)
-        # Direction is the whole segment, so t in [0, 1] spans anchor to tag; a hair is trimmed at both ends
-        # so a tag touching a surface (or an anchor on the ground) does not count as blocked.
+        return self._line_of_sight(px, py, pz, ids)
+
+    def _line_of_sight(self, px: float, py: float, pz: float, ids: list[int] | range) -> NDArray[np.bool_]:
+        # One ray per anchor, built from Python floats in one call (the differences in float64, then stored
+        # as float32). Direction is the whole segment, so t in [0, 1] spans anchor to tag; a hair is trimmed
+        # at both ends so a tag touching a surface (or an anchor on the ground) does not count as blocked.
+        # `from_numpy` shares the (fresh) array instead of copying it: this runs for every range.
+        rays = np.array(
+            [(ax, ay, az, px - ax, py - ay, pz - az) for ax, ay, az in (self._anchors_py[i] for i in ids)],
+            dtype=np.float32,
+        )
         occluded = self._scene.test_occlusions(
-            self._o3d.core.Tensor(rays), tnear=1e-4, tfar=1.0 - 1e-4, nthreads=1
+            self._o3d.core.Tensor.from_numpy(rays), tnear=1e-4, tfar=1.0 - 1e-4, nthreads=1
         ).numpy()
-        return ~occluded.astype(bool)
+        return ~occluded.astype(bool, copy=False)
 
     def anchors_in_reach(self, position_m: ArrayLike) -> int:
         """How many anchors are within max range and in line of sight of `position_m`."""
@@ -158,7 +167,9 @@ class UwbRanging:
             r += c.nlos_sigma_m * rng.standard_normal()
         if rng.random() < c.outlier_prob:
             r += rng.choice((-1.0, 1.0)) * rng.uniform(c.outlier_min_m, c.outlier_max_m)
-        delay = c.latency_s + (rng.uniform(0.0, c.latency_jitter_s) if c.latency_jitter_s > 0 else 0.0)
+        # low + (high − low)·U is what Generator.uniform computes, draw for draw, without its argument
+        # handling (a few µs a call).
+        delay = c.latency_s + (0.0 + c.latency_jitter_s * rng.random() if c.latency_jitter_s > 0 else 0.0)
         return RangeMeasurement(
             t=t,
             t_arrival=t + delay,
@@ -170,22 +181,28 @@ class UwbRanging:
 
     def measure(self, t: float, position_m: ArrayLike) -> list[RangeMeasurement]:
         """Take the ranges due at t (true tag position `position_m`) and return those that have arrived."""
-        p = np.asarray(position_m, dtype=float)
         due = self._due_anchors(t)
         if due:
-            ids = np.asarray(due, dtype=int)
-            dist = np.linalg.norm(self._anchors[ids] - p, axis=1)
-            reach = dist <= self.cfg.max_range_m
-            los = np.ones(len(ids), dtype=bool)
-            if reach.any() and self._scene is not None:
-                los[reach] = self.line_of_sight(p, ids[reach])
-            for anchor, d, ok, lo in zip(due, dist, reach, los):
-                if not ok:
-                    continue
-                m = self._range(t, anchor, float(d), bool(lo))
-                if m is not None:
-                    heapq.heappush(self._pending, (m.t_arrival, self._seq, m))
-                    self._seq += 1
+            # Distances on Python floats (usually one anchor is due: numpy on a 3-vector costs more).
+            px, py, pz = np.asarray(position_m, dtype=float).tolist()
+            max_range = self.cfg.max_range_m
+            reach: list[tuple[int, float]] = []
+            for anchor in due:
+                ax, ay, az = self._anchors_py[anchor]
+                dx, dy, dz = ax - px, ay - py, az - pz
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if d <= max_range:
+                    reach.append((anchor, d))
+            if reach:
+                if self._scene is not None:
+                    los = self._line_of_sight(px, py, pz, [anchor for anchor, _ in reach]).tolist()
+                else:
+                    los = [True] * len(reach)
+                for (anchor, d), lo in zip(reach, los):
+                    m = self._range(t, anchor, d, lo)
+                    if m is not None:
+                        heapq.heappush(self._pending, (m.t_arrival, self._seq, m))
+                        self._seq += 1
         out: list[RangeMeasurement] = []
         while self._pending and self._pending[0][0] <= t + 1e-9:
             out.append(heapq.heappop(self._pending)[2])

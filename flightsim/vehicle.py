@@ -184,8 +184,7 @@ class Hexacopter:
             raise ValueError(f"rotor command must be {N_ROTORS} finite speeds, got {rotor_cmd_radps!r}")
         wind = np.asarray(wind_mps, dtype=float).tolist()
         v_start = tuple(self._v)
-        for _ in range(n):
-            self._substep(h, cmd, wind)
+        self._integrate(n, h, cmd, wind)
         s = self.state
         # The IMU integrates over its sample period: report the mean acceleration of the whole step,
         # (v_end - v_start)/dt, which also carries touch-down impulses at their true size.
@@ -198,108 +197,140 @@ class Hexacopter:
         s.world_from_body[:] = self._rotation()
         return s
 
-    def _substep(self, dt: float, cmd: list[float], wind: list[float]) -> None:
-        # One explicit-midpoint step: forces and torques are evaluated at t + dt/2 (mid-step rotor speeds
-        # from the exact motor lag, mid-step body rate, attitude and velocity): second order throughout.
+    def _integrate(self, n: int, dt: float, cmd: list[float], wind: list[float]) -> None:
+        """`n` explicit-midpoint steps of `dt`: forces and torques are evaluated at t + dt/2 (mid-step rotor
+        speeds from the exact motor lag, mid-step body rate, attitude and velocity): second order
+        throughout. The state lives in local floats for the whole loop and the six rotors are written
+        out: the per-substep cost is then the arithmetic itself, not attribute look-ups and list
+        comprehensions (this runs 500 times per simulated second per vehicle)."""
         if dt != self._alpha_dt:
             self._alpha_dt = dt
             self._alpha = math.exp(-dt / self.cfg.motor_time_constant_s)
             self._alpha_half = math.exp(-0.5 * dt / self.cfg.motor_time_constant_s)
         a, a_half = self._alpha, self._alpha_half
-        old = self._rotors
-        self._rotors = [c + (r - c) * a for c, r in zip(cmd, old)]
-        mid = [c + (r - c) * a_half for c, r in zip(cmd, old)]
-        sq = [r * r for r in mid]
-        ra, pa = self._roll_arm, self._pitch_arm
-        thrust = self._kf * (sq[0] + sq[1] + sq[2] + sq[3] + sq[4] + sq[5])
-        tau_x = self._kf * (
-            ra[0] * sq[0] + ra[1] * sq[1] + ra[2] * sq[2] + ra[3] * sq[3] + ra[4] * sq[4] + ra[5] * sq[5]
-        )
-        tau_y = self._kf * (
-            pa[0] * sq[0] + pa[1] * sq[1] + pa[2] * sq[2] + pa[3] * sq[3] + pa[4] * sq[4] + pa[5] * sq[5]
-        )
-        tau_z = -self._kfm * (sq[0] - sq[1] + sq[2] - sq[3] + sq[4] - sq[5])
-
-        # Euler's equations by the midpoint rule (a first-order scheme drifts the angular momentum of a
-        # body tumbling at 2 rad/s by ~2 % per second).
+        c0, c1, c2, c3, c4, c5 = cmd
+        o0, o1, o2, o3, o4, o5 = self._rotors
+        ra0, ra1, ra2, ra3, ra4, ra5 = self._roll_arm
+        pa0, pa1, pa2, pa3, pa4, pa5 = self._pitch_arm
+        kf, kfm, cd = self._kf, self._kfm, self._cd
         jx, jy, jz = self._jx, self._jy, self._jz
         cx, cy, cz = (jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz
-        ex, ey, ez = tau_x / jx, tau_y / jy, tau_z / jz
-        wx, wy, wz = self._w
-        hdt = 0.5 * dt
-        mx = wx + hdt * (ex - cx * wy * wz)
-        my = wy + hdt * (ey - cy * wz * wx)
-        mz = wz + hdt * (ez - cz * wx * wy)
-        wx, wy, wz = (
-            wx + dt * (ex - cx * my * mz),
-            wy + dt * (ey - cy * mz * mx),
-            wz + dt * (ez - cz * mx * my),
-        )
-
-        # Attitude: two half-step exact exponentials of the midpoint rate; the first gives the mid-step
-        # attitude the forces are rotated with.
-        qw, qx, qy, qz = self._q
-        rate = math.sqrt(mx * mx + my * my + mz * mz)
-        quarter = 0.25 * rate * dt
-        if quarter > 1e-12:
-            c, k = math.cos(quarter), math.sin(quarter) / rate
-        else:
-            c, k = 1.0, 0.25 * dt
-        dx, dy, dz = k * mx, k * my, k * mz
-        hw = qw * c - qx * dx - qy * dy - qz * dz
-        hx = qw * dx + qx * c + qy * dz - qz * dy
-        hy = qw * dy - qx * dz + qy * c + qz * dx
-        hz = qw * dz + qx * dy - qy * dx + qz * c
-        nw = hw * c - hx * dx - hy * dy - hz * dz
-        nx = hw * dx + hx * c + hy * dz - hz * dy
-        ny = hw * dy - hx * dz + hy * c + hz * dx
-        nz = hw * dz + hx * dy - hy * dx + hz * c
-        inv_n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        self._q = (nw * inv_n, nx * inv_n, ny * inv_n, nz * inv_n)
-
-        r00, r01, r02 = 1.0 - 2.0 * (hy * hy + hz * hz), 2.0 * (hx * hy - hw * hz), 2.0 * (hx * hz + hw * hy)
-        r10, r11, r12 = 2.0 * (hx * hy + hw * hz), 1.0 - 2.0 * (hx * hx + hz * hz), 2.0 * (hy * hz - hw * hx)
-        r20, r21, r22 = 2.0 * (hx * hz - hw * hy), 2.0 * (hy * hz + hw * hx), 1.0 - 2.0 * (hx * hx + hy * hy)
-        vx, vy, vz = self._v
-        # Mid-step velocity for the drag, extrapolated with the previous step's acceleration (an O(dt²)
-        # estimate, so the step stays second order without a second force evaluation).
-        lx, ly, lz = self._acc_prev
-        ax_ = vx + hdt * lx - wind[0]
-        ay_ = vy + hdt * ly - wind[1]
-        az_ = vz + hdt * lz - wind[2]
-        # Air-relative velocity in body axes (R^T v_air).
-        ubx = r00 * ax_ + r10 * ay_ + r20 * az_
-        uby = r01 * ax_ + r11 * ay_ + r21 * az_
-        ubz = r02 * ax_ + r12 * ay_ + r22 * az_
-        speed = math.sqrt(ubx * ubx + uby * uby + ubz * ubz)
-        c_rot = self._cd * (mid[0] + mid[1] + mid[2] + mid[3] + mid[4] + mid[5])
-        fbx = -(c_rot + self._bx * speed) * ubx
-        fby = -(c_rot + self._by * speed) * uby
-        fbz = thrust - self._bz * speed * ubz
+        bx, by, bz = self._bx, self._by, self._bz
         inv_m = 1.0 / self._m
-        acc_x = (r00 * fbx + r01 * fby + r02 * fbz) * inv_m
-        acc_y = (r10 * fbx + r11 * fby + r12 * fbz) * inv_m
-        acc_z = (r20 * fbx + r21 * fby + r22 * fbz) * inv_m - self._g
-
-        nvx, nvy, nvz = vx + acc_x * dt, vy + acc_y * dt, vz + acc_z * dt
+        grav = self._g
+        w_x, w_y, w_z = wind
+        wx, wy, wz = self._w
+        qw, qx, qy, qz = self._q
+        vx, vy, vz = self._v
         px, py, pz = self._p
-        px, py, pz = px + 0.5 * (vx + nvx) * dt, py + 0.5 * (vy + nvy) * dt, pz + 0.5 * (vz + nvz) * dt
+        lx, ly, lz = self._acc_prev
+        hdt = 0.5 * dt
+        on_ground = False
+        for _ in range(n):
+            # Motors: exact first-order lag towards the command, at the step's end and its middle.
+            d0, d1, d2, d3, d4, d5 = o0 - c0, o1 - c1, o2 - c2, o3 - c3, o4 - c4, o5 - c5
+            m0, m1, m2 = c0 + d0 * a_half, c1 + d1 * a_half, c2 + d2 * a_half
+            m3, m4, m5 = c3 + d3 * a_half, c4 + d4 * a_half, c5 + d5 * a_half
+            o0, o1, o2, o3, o4, o5 = (
+                c0 + d0 * a,
+                c1 + d1 * a,
+                c2 + d2 * a,
+                c3 + d3 * a,
+                c4 + d4 * a,
+                c5 + d5 * a,
+            )
+            s0, s1, s2, s3, s4, s5 = m0 * m0, m1 * m1, m2 * m2, m3 * m3, m4 * m4, m5 * m5
+            thrust = kf * (s0 + s1 + s2 + s3 + s4 + s5)
+            tau_x = kf * (ra0 * s0 + ra1 * s1 + ra2 * s2 + ra3 * s3 + ra4 * s4 + ra5 * s5)
+            tau_y = kf * (pa0 * s0 + pa1 * s1 + pa2 * s2 + pa3 * s3 + pa4 * s4 + pa5 * s5)
+            tau_z = -kfm * (s0 - s1 + s2 - s3 + s4 - s5)
 
-        self._on_ground = False
-        if pz <= 0.0:
-            pz = 0.0
-            if nvz < 0.0:
-                nvz = 0.0
-            if acc_z <= 0.0:
-                # Resting on the gear: no sliding, no tipping; keep the heading.
-                self._on_ground = True
-                nvx = nvy = nvz = 0.0
-                wx = wy = wz = 0.0
-                qw, qx, qy, qz = self._q
-                yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-                self._q = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+            # Euler's equations by the midpoint rule (a first-order scheme drifts the angular momentum of
+            # a body tumbling at 2 rad/s by ~2 % per second).
+            ex, ey, ez = tau_x / jx, tau_y / jy, tau_z / jz
+            mx = wx + hdt * (ex - cx * wy * wz)
+            my = wy + hdt * (ey - cy * wz * wx)
+            mz = wz + hdt * (ez - cz * wx * wy)
+            wx, wy, wz = (
+                wx + dt * (ex - cx * my * mz),
+                wy + dt * (ey - cy * mz * mx),
+                wz + dt * (ez - cz * mx * my),
+            )
+
+            # Attitude: two half-step exact exponentials of the midpoint rate; the first gives the
+            # mid-step attitude the forces are rotated with.
+            rate = math.sqrt(mx * mx + my * my + mz * mz)
+            quarter = 0.25 * rate * dt
+            if quarter > 1e-12:
+                c, k = math.cos(quarter), math.sin(quarter) / rate
+            else:
+                c, k = 1.0, 0.25 * dt
+            dx, dy, dz = k * mx, k * my, k * mz
+            hw = qw * c - qx * dx - qy * dy - qz * dz
+            hx = qw * dx + qx * c + qy * dz - qz * dy
+            hy = qw * dy - qx * dz + qy * c + qz * dx
+            hz = qw * dz + qx * dy - qy * dx + qz * c
+            nw = hw * c - hx * dx - hy * dy - hz * dz
+            nx = hw * dx + hx * c + hy * dz - hz * dy
+            ny = hw * dy - hx * dz + hy * c + hz * dx
+            nz = hw * dz + hx * dy - hy * dx + hz * c
+            inv_n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+            qw, qx, qy, qz = nw * inv_n, nx * inv_n, ny * inv_n, nz * inv_n
+
+            r00, r01, r02 = (
+                1.0 - 2.0 * (hy * hy + hz * hz),
+                2.0 * (hx * hy - hw * hz),
+                2.0 * (hx * hz + hw * hy),
+            )
+            r10, r11, r12 = (
+                2.0 * (hx * hy + hw * hz),
+                1.0 - 2.0 * (hx * hx + hz * hz),
+                2.0 * (hy * hz - hw * hx),
+            )
+            r20, r21, r22 = (
+                2.0 * (hx * hz - hw * hy),
+                2.0 * (hy * hz + hw * hx),
+                1.0 - 2.0 * (hx * hx + hy * hy),
+            )
+            # Mid-step velocity for the drag, extrapolated with the previous step's acceleration (an
+            # O(dt²) estimate, so the step stays second order without a second force evaluation).
+            ax_ = vx + hdt * lx - w_x
+            ay_ = vy + hdt * ly - w_y
+            az_ = vz + hdt * lz - w_z
+            # Air-relative velocity in body axes (R^T v_air).
+            ubx = r00 * ax_ + r10 * ay_ + r20 * az_
+            uby = r01 * ax_ + r11 * ay_ + r21 * az_
+            ubz = r02 * ax_ + r12 * ay_ + r22 * az_
+            speed = math.sqrt(ubx * ubx + uby * uby + ubz * ubz)
+            c_rot = cd * (m0 + m1 + m2 + m3 + m4 + m5)
+            fbx = -(c_rot + bx * speed) * ubx
+            fby = -(c_rot + by * speed) * uby
+            fbz = thrust - bz * speed * ubz
+            acc_x = (r00 * fbx + r01 * fby + r02 * fbz) * inv_m
+            acc_y = (r10 * fbx + r11 * fby + r12 * fbz) * inv_m
+            acc_z = (r20 * fbx + r21 * fby + r22 * fbz) * inv_m - grav
+
+            nvx, nvy, nvz = vx + acc_x * dt, vy + acc_y * dt, vz + acc_z * dt
+            px, py, pz = px + 0.5 * (vx + nvx) * dt, py + 0.5 * (vy + nvy) * dt, pz + 0.5 * (vz + nvz) * dt
+
+            on_ground = False
+            if pz <= 0.0:
+                pz = 0.0
+                if nvz < 0.0:
+                    nvz = 0.0
+                if acc_z <= 0.0:
+                    # Resting on the gear: no sliding, no tipping; keep the heading.
+                    on_ground = True
+                    nvx = nvy = nvz = 0.0
+                    wx = wy = wz = 0.0
+                    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                    qw, qx, qy, qz = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
+            lx, ly, lz = (nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt
+            vx, vy, vz = nvx, nvy, nvz
+        self._on_ground = on_ground
+        self._rotors = [o0, o1, o2, o3, o4, o5]
         self._w = [wx, wy, wz]
-        acc = ((nvx - vx) / dt, (nvy - vy) / dt, (nvz - vz) / dt)
-        self._acc_prev = acc
-        self._v = [nvx, nvy, nvz]
+        self._q = (qw, qx, qy, qz)
+        self._acc_prev = (lx, ly, lz)
+        self._v = [vx, vy, vz]
         self._p = [px, py, pz]

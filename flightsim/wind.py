@@ -52,7 +52,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cholesky, expm, solve_continuous_lyapunov
+from scipy.linalg import cholesky, solve_continuous_lyapunov
 from scipy.signal import tf2ss
 
 from aerial_common.config import spec
@@ -264,7 +264,11 @@ def _second_order_filter(t_s: float, dt: float) -> tuple[tuple, tuple, tuple]:
     a_n = np.linalg.solve(l_p, a @ l_p)
     c_n = c @ l_p
     c_n /= np.linalg.norm(c_n)  # unit output variance, since the state covariance is I
-    a_d = expm(a_n * dt)
+    # Both poles sit at −1/T, so A + I/T is nilpotent ((A + I/T)² = 0, Cayley–Hamilton) and the exponential
+    # is exactly e^{−dt/T} (I + (A + I/T) dt). Written out rather than scipy.linalg.expm: with a
+    # multi-threaded OpenBLAS (the default outside the benches) expm of this 2×2 took ~12 ms a call
+    # against ~25 µs single-threaded, and a new height bin needs two; the test suite checks it against expm.
+    a_d = math.exp(-dt / t_s) * (np.eye(2) + (a_n + np.eye(2) / t_s) * dt)
     q = np.eye(2) - a_d @ a_d.T
     q = 0.5 * (q + q.T)
     l_q = cholesky(q + 1e-15 * np.eye(2), lower=True)

@@ -461,3 +461,33 @@ def test_fast_euler_extraction_matches_frames() -> None:
     for roll, pitch, yaw in rng.uniform([-1.0, -1.2, -math.pi], [1.0, 1.2, math.pi], (50, 3)):
         r = rotation_from_rpy(roll, pitch, yaw)
         np.testing.assert_allclose(_rpy(r), rpy_from_rotation(r), atol=1e-12)
+
+
+def test_reference_tabulated_on_the_loop_grid_matches_direct_sampling() -> None:
+    """The simulator hands the MPC its reference tabulated on the loop's tick (flightsim.simulate): at the
+    horizon's sample times that must give what evaluating the trajectory gives, after the end too (the
+    landing descent), and times off the grid must fall back to evaluation."""
+    from flightsim.simulate import _ShiftedReference
+    from flightsim.trajectory import SmoothTrajectory
+
+    traj = SmoothTrajectory(
+        [0.0, 4.0, 9.0, 12.0],
+        [[0.0, 0.0, 0.0], [0.0, 0.0, 5.0], [6.0, 2.0, 6.0], [6.0, 2.0, 6.0]],
+        [0.0, 0.0, 1.0, 1.0],
+        (1.0, 0.5),
+    )
+    t0, dt = 3.0, 0.01
+    direct = _ShiftedReference(traj, t0, 0.3)
+    table = _ShiftedReference(traj, t0, 0.3, grid_s=dt)
+    fields = ("position_m", "velocity_mps", "acceleration_mps2", "yaw_rad", "yaw_rate_radps")
+    for k in (300, 301, 777, 1200, int((t0 + traj.duration_s) / dt) - 3):  # loop ticks, some past the end
+        ts = k * dt + 0.1 * np.arange(21)
+        a, b = direct.sample_many(ts), table.sample_many(ts)
+        for name in fields:
+            np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0.0, atol=1e-9, err_msg=name)
+    assert table.sample_many(ts + 0.5 * dt).position_m[0] == pytest.approx(
+        direct.sample_many(ts + 0.5 * dt).position_m[0], abs=1e-12
+    )
+    mid = table.sample_many(np.array([t0 + 5.005]))  # off the grid: evaluated, not the neighbouring row
+    assert mid.position_m[0, 2] == pytest.approx(traj.sample(5.005).position_m[2], abs=1e-12)
+    assert abs(mid.position_m[0, 2] - traj.sample(5.0).position_m[2]) > 1e-4

@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from scipy.signal import welch
+from scipy.linalg import expm, solve_continuous_lyapunov
+from scipy.signal import tf2ss, welch
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
@@ -16,6 +17,7 @@ from flightsim.wind import (
     CalmWind,
     SiteWind,
     WindConfig,
+    _second_order_filter,
     discrete_gust_shape,
     dryden_low_altitude,
     make_wind,
@@ -63,6 +65,23 @@ def test_dryden_formulas_low_altitude() -> None:
     assert scale[0] / FT_M == pytest.approx(505.6, rel=1e-3)  # L_u ≈ 506 ft, not the 1797 value
     # Clamped below 10 ft.
     np.testing.assert_allclose(dryden_low_altitude(0.5, w20)[1], dryden_low_altitude(10.0 * FT_M, w20)[1])
+
+
+@pytest.mark.parametrize("t_s", [0.05, 0.3, 2.0, 30.0, 400.0])
+def test_second_order_filter_is_the_exact_sampled_process(t_s: float) -> None:
+    # A_d written out (double pole) equals scipy's matrix exponential; the state stays unit-white and the
+    # output has unit variance, against the Lyapunov solution of the original (1 + √3 T s)/(1 + T s)² form.
+    dt = 0.01
+    a_d, l_q, c_n = _second_order_filter(t_s, dt)
+    a, b, c, _ = tf2ss([math.sqrt(3.0) * t_s, 1.0], [t_s * t_s, 2.0 * t_s, 1.0])
+    p = solve_continuous_lyapunov(a, -b @ b.T)
+    l_p = np.linalg.cholesky(p)
+    a_n = np.linalg.solve(l_p, a @ l_p)
+    ad = np.array(a_d).reshape(2, 2)
+    np.testing.assert_allclose(ad, expm(a_n * dt), rtol=0.0, atol=1e-13)
+    lq = np.array([[l_q[0], 0.0], [l_q[1], l_q[2]]])
+    np.testing.assert_allclose(ad @ ad.T + lq @ lq.T, np.eye(2), atol=1e-12)
+    assert float(np.dot(c_n, c_n)) == pytest.approx(1.0)
 
 
 # A long turbulence record at the lowest valid height in a 10 m/s wind: short time constants
