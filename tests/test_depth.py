@@ -203,3 +203,53 @@ def test_map_files_round_trip_in_colmap_layout(tmp_path: Path) -> None:
     back = pycolmap.DepthMap()
     back.read(dpath)
     np.testing.assert_array_equal(np.asarray(back.to_array()), depth)
+
+
+def _window_disparities(rect: dm.Rectified, K: np.ndarray, depth_m: float) -> np.ndarray:
+    """Rectified disparities of points at `depth_m` along the reference axis on the image corners and
+    centre (the extremes over the image)."""
+    px = np.array([[0, 0, 1], [W - 1, 0, 1], [0, H - 1, 1], [W - 1, H - 1, 1], [W / 2, H / 2, 1]], float)
+    z_rect = depth_m * (px @ np.linalg.inv(K).T @ rect.R1.T)[:, 2]
+    return rect.f * rect.baseline_m / z_rect
+
+
+def test_capped_window_searches_the_structure_first(scene) -> None:
+    """Far terrain full of sparse points places a capped window on the terrain; the structure's depth
+    range puts the structure's disparities inside it (its near end when they alone exceed the cap), and
+    SGBM then finds the structure."""
+    sc, K, poses, grey = scene
+    grid = dm.map_grid(K, W, H, 1.0)
+    cfg = DepthConfig(max_num_disparities=64)
+    T = np.linalg.inv(poses[3]) @ poses[2]
+    rect = dm.rectify_pair(grid.image_K, grid.image_K, W, H, T, cfg)
+    assert rect is not None
+    terrain = np.linspace(40.0, 90.0, 300)
+    gt = true_depth(sc, poses[2], grid.map_K, W, H)
+    gt[gt > 5.0] = 0.0  # the structure: the tower and the ground at its foot
+    structure = (0.9 * float(gt[gt > 0].min()), 5.0)
+    span = (0.5, 200.0)
+
+    lo, num, capped = dm.disparity_window(rect, grid.image_K, W, H, span, cfg, terrain)
+    assert capped and num == 64
+    assert np.all(_window_disparities(rect, grid.image_K, structure[0]) >= lo + num)  # cut off
+    lo, num, _ = dm.disparity_window(rect, grid.image_K, W, H, span, cfg, terrain, structure)
+    for z in structure:
+        d = _window_disparities(rect, grid.image_K, z)
+        assert np.all((d >= lo) & (d < lo + num))
+    # Wider than the cap: the near end of the structure.
+    lo, num, _ = dm.disparity_window(rect, grid.image_K, W, H, span, cfg, terrain, (0.6, 5.0))
+    d_near = _window_disparities(rect, grid.image_K, 0.6)
+    assert lo + num - 2 <= d_near.max() < lo + num
+
+    args = (grey[2], grey[3], grid.image_K, grid.image_K, T, span, cfg, terrain)
+    cut, _ = dm.pair_depth(*args)
+    found, st = dm.pair_depth(*args, structure)
+    assert st.capped
+    s = gt > 0
+
+    def good(d: np.ndarray) -> float:  # share of the structure with a depth within 2 %
+        return float(np.mean((d[s] > 0) & (np.abs(d[s] - gt[s]) < 0.02 * gt[s])))
+
+    assert good(found) > 0.75  # measured 0.88
+    assert good(cut) < 0.05  # measured 0.0: the structure is outside the search
+    assert _rel_err(found, gt)[0] < 0.006  # as the uncapped pair above
