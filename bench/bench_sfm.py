@@ -1,25 +1,36 @@
 """Benchmark of the SfM stage (recon.sfm) against pycolmap's plain path, and of CLAHE's effect on SIFT.
 
 Part 1 — SfM. Keyframes are rendered (tests/synthetic_scene.py, 640x480, ray cast) along a helix around
-a textured tower: N frames for one turn and 2N for two turns at the same spacing (a mission twice as
-long). The camera-centre priors are the true centres plus Gaussian noise (σ per axis, default 0.3 m).
+a textured tower, N frames per turn at a constant pitch (1.5 m per turn); the runs take the first
+k·N frames (k turns) for each k of `--scales` (default N, 2N, 4N): a mission k times as long. The
+camera-centre priors are the true centres plus Gaussian noise (σ per axis, default 0.3 m).
 On the same images, in the same run:
-- ours (SfmConfig defaults): known intrinsics, priors with covariance, SIFT without the 2x upsampled
-  octave (first_octave 0), spatial matching on the priors (3-D) plus per-agent sequential neighbours,
-  mapping from the prior poses (triangulation, robust prior-weighted BA, re-triangulation), final
-  robust prior BA;
+- ours (SfmConfig defaults): known intrinsics, priors with covariance, OpenCV SIFT, spatial matching
+  on the priors (3-D) plus per-agent sequential neighbours, mapping from the prior poses
+  (triangulation, robust prior-weighted BA, re-triangulation), final robust prior BA;
 - baseline (plain COLMAP): the same database and intrinsics, COLMAP's default SIFT (first_octave -1),
   exhaustive matching, incremental mapping without priors, then a robust similarity onto the prior
-  positions (align_reconstruction_to_locations).
+  positions (align_reconstruction_to_locations). It runs for `--baseline-scales` only (default N and
+  2N: at 4N its exhaustive matching alone is ~8 CPU-minutes here).
 `--ours-incremental` also runs our pairing and priors with COLMAP's incremental mapper and default
 SIFT (the previous pipeline), to separate the effect of the SIFT settings and of the mapper.
-The table gives the time per sub-step, end to end, registered frames, camera-centre error against the
-truth (RMSE / median) for ours, the baseline and the priors, and the time ratios baseline / ours.
+The tables give registered frames, verified pairs per frame, camera-centre error against the truth
+(RMSE / median / max) for each method and the priors, the time per sub-step (wall and CPU of all
+threads), our CPU time per frame (flat when our cost is linear in the frames) and the ratios
+baseline / ours per N.
+
+Scaling: ours costs about a constant per verified pair (matching, triangulation, BA observations), and
+the pairs per frame grow until the spatial neighbourhood is full: one turn has only along-track
+neighbours (~3 pairs per frame), two turns add the turn above or below (~6), from four turns on
+interior frames see both (~9-10, bounded by spatial_max_neighbors). Between N and 2N both methods'
+matching therefore grows about 4x; from 2N on ours grows linearly and the exhaustive baseline
+quadratically.
 
 Part 2 — CLAHE. Close-up frames (with sensor noise) of a textured tower and of a white (3 % contrast)
 tower: COLMAP SIFT keypoints per frame and SfM registration on the originals and on the CLAHE copies.
 
-Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--sigma 0.3] [--seed 0] [--workdir DIR]
+Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--scales 1,2,4] [--baseline-scales 1,2] [--sigma 0.3]
+     [--seed 0] [--workdir DIR] [--skip-clahe]
 Timings on shared machines vary up to 2x between runs: compare ratios within one run.
 """
 
@@ -63,12 +74,23 @@ def _steps(res: SfmResult, key: str = "timings_s") -> dict[str, float]:
     }
 
 
+PITCH_M = 1.5  # helix rise per turn
+
+
 def bench_sfm(
-    root: Path, n: int, sigma_m: float, seed: int, max_features: int, with_incremental: bool
+    root: Path,
+    n: int,
+    scales: list[int],
+    baseline_scales: list[int],
+    sigma_m: float,
+    seed: int,
+    max_features: int,
+    with_incremental: bool,
 ) -> None:
     rng = np.random.default_rng(seed)
     scene = make_scene(rng)
-    poses = helix_poses(2 * n, radius_m=6.0, z0_m=1.5, z1_m=4.5, turns=2.0)
+    turns = max(scales)
+    poses = helix_poses(turns * n, radius_m=6.0, z0_m=1.5, z1_m=1.5 + PITCH_M * turns, turns=float(turns))
     t0 = time.perf_counter()
     ds = render_dataset(
         root / "images",
@@ -102,75 +124,90 @@ def bench_sfm(
             ours_cfg, sift_extractor="colmap", mapper="incremental", reprojection_loss="trivial"
         )
         methods.append(("ours-inc", inc_cfg))
-    names = [m for m, _ in methods]
     rows = []
-    for count in (n, 2 * n):
+    for k in sorted(scales):
+        count = k * n
         frames = ds.frames[:count]
         log = root / f"colmap_{count}.log"
         res = {}
         for name, cfg in methods:
+            if name != "ours" and k not in baseline_scales:
+                continue
             res[name] = run_sfm(frames, ds.image_dir, root / f"{name}_{count}", cfg, log)
             print(
                 f"  N={count} {name}: done in {res[name].stats['timings_s']['total']:.1f} s, "
                 f"peak RSS {_peak_rss_mib():.0f} MiB",
                 flush=True,
             )
-        ids = [f.frame_id for f in frames]
-        rows.append((count, res, ids))
+        rows.append((count, res, [f.frame_id for f in frames]))
 
     truth = ds.world_from_cam_true
     print()
     print(
-        f"SfM on rendered keyframes, 640x480, priors σ = {sigma_m} m per axis, "
+        f"SfM on rendered keyframes, 640x480, {n} frames per helix turn, priors σ = {sigma_m} m per axis, "
         f"SIFT cap {max_features}, 2 threads"
     )
     print(
-        f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'kp/frame':>9}{'pairs':>7}{'points':>8}"
-        f"{'reproj px':>10}"
-        f"{'RMSE m':>9}{'median m':>9}{'max m':>8}"
+        f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'kp/frame':>9}{'pairs':>7}{'pairs/fr':>9}"
+        f"{'points':>8}{'reproj px':>10}{'RMSE m':>9}{'median m':>9}{'max m':>8}"
     )
     for count, res, ids in rows:
-        for name in names:
-            r = res[name]
+        for name, r in res.items():
             e = pose_errors(r.frames, truth, "refined")
             models = "/".join(str(m["registered"]) for m in r.stats["models"]) or "-"
             pairs = r.stats["pairing"]["verified_pairs"]
             print(
                 f"{count:>4} {name:<9}{r.num_registered:>11}{models:>8}"
-                f"{r.stats['keypoints'] / len(r.frames):>9.0f}{pairs:>7}"
+                f"{r.stats['keypoints'] / len(r.frames):>9.0f}{pairs:>7}{pairs / count:>9.1f}"
                 f"{r.stats['points']:>8}{r.stats['mean_reprojection_error_px']:>10.3f}"
                 f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
             )
         p = pose_errors(res["ours"].frames, truth, "prior", frame_ids=ids)
         print(
-            f"{count:>4} {'priors':<9}{'':>53}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
+            f"{count:>4} {'priors':<9}{'':>62}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
             f"{p.centre_max_m:>8.3f}"
         )
     for key, label in (("timings_s", "wall time"), ("cpu_s", "CPU time, all threads")):
         print()
         print(f"{label} per sub-step, s")
-        print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>16}" for s in STEPS))
+        print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>16}" for s in STEPS) + f"{'per frame':>11}")
         for count, res, _ in rows:
-            for name in names:
-                st = _steps(res[name], key)
-                print(f"{count:>4} {name:<9}" + "".join(f"{st[s]:>16.2f}" for s in STEPS))
-        print(f"ratio baseline / ours ({label})")
-        print(
-            f"{'N':>4} {'method':<9}"
-            + "".join(f"{s:>16}" for s in ("extract", "match", "match+map", "total"))
-        )
-        for count, res, _ in rows:
-            b = _steps(res["baseline"], key)
-            for name in names[1:]:
-                o = _steps(res[name], key)
-                mm_b = b["match"] + b["mapping"] + b["align/final BA"]
-                mm_o = o["match"] + o["mapping"] + o["align/final BA"]
-                ratios = (b["extract"] / o["extract"], b["match"] / o["match"], mm_b / mm_o)
+            for name, r in res.items():
+                st = _steps(r, key)
                 print(
                     f"{count:>4} {name:<9}"
-                    + "".join(f"{r:>16.2f}" for r in ratios)
-                    + f"{b['total'] / o['total']:>16.2f}"
+                    + "".join(f"{st[s]:>16.2f}" for s in STEPS)
+                    + f"{st['total'] / count:>11.3f}"
                 )
+    print()
+    print("ratio baseline / ours")
+    print(
+        f"{'N':>4} {'method':<9}{'CPU total':>12}{'wall total':>12}{'CPU match+map':>15}{'CPU extract':>13}"
+        f"{'CPU match':>11}"
+    )
+    for count, res, _ in rows:
+        if "baseline" not in res:
+            continue
+        b, bw = _steps(res["baseline"], "cpu_s"), _steps(res["baseline"], "timings_s")
+        for name in [m for m in res if m != "baseline"]:
+            o, ow = _steps(res[name], "cpu_s"), _steps(res[name], "timings_s")
+            mm_b = b["match"] + b["mapping"] + b["align/final BA"]
+            mm_o = o["match"] + o["mapping"] + o["align/final BA"]
+            print(
+                f"{count:>4} {name:<9}{b['total'] / o['total']:>12.2f}{bw['total'] / ow['total']:>12.2f}"
+                f"{mm_b / mm_o:>15.2f}{b['extract'] / o['extract']:>13.2f}{b['match'] / o['match']:>11.2f}"
+            )
+    print()
+    print("growth of the CPU time from the previous N (x; 2.0 = linear when N doubles)")
+    print(f"{'N':>4} {'frames x':>9}" + "".join(f"{m:>10}" for m, _ in methods))
+    for (c0, r0, _), (c1, r1, _) in zip(rows, rows[1:]):
+        cells = []
+        for name, _ in methods:
+            if name in r0 and name in r1:
+                cells.append(f"{r1[name].stats['cpu_s']['total'] / r0[name].stats['cpu_s']['total']:>10.2f}")
+            else:
+                cells.append(f"{'-':>10}")
+        print(f"{c1:>4} {c1 / c0:>9.1f}" + "".join(cells))
     print(f"peak RSS {_peak_rss_mib():.0f} MiB (ru_maxrss, whole process)")
 
 
@@ -227,7 +264,9 @@ def bench_clahe(root: Path, seed: int, n: int = 12, noise_dn: float = 1.0) -> No
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=40, help="frames per helix turn (N); 2N are also run")
+    ap.add_argument("--n", type=int, default=40, help="frames per helix turn (N)")
+    ap.add_argument("--scales", default="1,2,4", help="run k·N frames (k turns) for each k")
+    ap.add_argument("--baseline-scales", default="1,2", help="the k at which the baseline also runs")
     ap.add_argument("--sigma", type=float, default=0.3, help="prior noise per axis, m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--features", type=int, default=2048, help="SIFT features per frame, both methods")
@@ -238,7 +277,20 @@ def main() -> None:
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_sfm_"))
     root.mkdir(parents=True, exist_ok=True)
     try:
-        bench_sfm(root, args.n, args.sigma, args.seed, args.features, args.ours_incremental)
+        scales = sorted({int(k) for k in args.scales.split(",")})
+        baseline_scales = [int(k) for k in args.baseline_scales.split(",") if k]
+        if not set(baseline_scales) <= set(scales):
+            ap.error("--baseline-scales must be a subset of --scales")
+        bench_sfm(
+            root,
+            args.n,
+            scales,
+            baseline_scales,
+            args.sigma,
+            args.seed,
+            args.features,
+            args.ours_incremental,
+        )
         if not args.skip_clahe:
             bench_clahe(root, args.seed)
     finally:

@@ -487,9 +487,9 @@ class SparseModel:
         `reprojection_loss` ("trivial", "cauchy", "soft_l1", "huber"; scale in pixels) bounds the
         pull of wrong matches that survived the mapper's 4 px filter; `prior_sigma_floor_m` raises the
         priors' covariance eigenvalues to at least that σ (an over-confident estimator otherwise pins
-        the cameras to its own correlated errors). `function_tolerance` is Ceres' own default: with
-        COLMAP's 0 the robust BA ran into the iteration cap (measured on the sample: 101 iterations
-        and 13.8 s CPU against 39 and 5.9 s, the same camera centres to 0.1 mm)."""
+        the cameras to its own correlated errors). `function_tolerance` 1e-6 is Ceres' own default:
+        with COLMAP's 0 the robust BA ran into the iteration cap (measured on the sample: 101
+        iterations and 13.8 s CPU against 39 and 5.9 s, the same camera centres to 0.1 mm)."""
         with pycolmap.Database.open(Path(db_path)) as db:
             priors = [_floored(p, prior_sigma_floor_m) for p in db.read_all_pose_priors()]
         opts = pycolmap.BundleAdjustmentOptions()
@@ -517,6 +517,7 @@ class SparseModel:
         return {
             "termination": str(summary.termination_type).split(".")[-1],
             "usable": bool(summary.is_solution_usable()),
+            "iterations": _iterations(summary),
         }
 
     def triangulate(
@@ -566,6 +567,14 @@ class SparseModel:
 
     def export_ply(self, path: Path) -> None:
         self._rec.export_PLY(Path(path))
+
+
+def _iterations(summary: pycolmap.BundleAdjustmentSummary) -> int:
+    """Ceres' iteration count (successful + unsuccessful steps); -1 without a Ceres summary."""
+    ceres = getattr(summary, "ceres_summary", None)
+    if ceres is None:
+        return -1
+    return int(ceres.num_successful_steps + ceres.num_unsuccessful_steps)
 
 
 def _loss(name: str) -> pycolmap.LossFunctionType:

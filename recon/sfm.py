@@ -7,7 +7,8 @@ neighbours of each agent (or exhaustive matching, the plain baseline); mapping, 
 
 - "prior_poses" (default): every frame starts at its UWB pose; points are triangulated from the
   verified matches with a ray tolerance wide enough for the UWB attitude error, then robust
-  prior-weighted bundle adjustment and strict re-triangulation alternate. No incremental
+  prior-weighted bundle adjustment and strict re-triangulation alternate. Its cost is linear in
+  the verified pairs (matches, observations). No incremental
   registration: the cost is a few triangulations and BAs, and frames with weak texture cannot split
   the model (measured on the sample with the sparser first_octave-0 features: 230/240 frames
   registered where the incremental mapper kept 109 in its largest model). Frames with fewer than
@@ -135,7 +136,12 @@ class SfmConfig:
     reprojection_loss_scale_px: float = spec(1.0, lo=0.01, hi=100.0)
     ba_max_num_iterations: int = spec(100, lo=1, hi=10000, doc="final (and prior_poses) BA iteration cap")
     ba_function_tolerance: float = spec(
-        1e-6, lo=0.0, hi=0.1, doc="relative cost change that ends those BAs (Ceres' default; COLMAP: 0)"
+        1e-5,
+        lo=0.0,
+        hi=0.1,
+        doc="relative cost change that ends those BAs (COLMAP: 0; Ceres: 1e-6). Measured at 1e-5 on the "
+        "bench (40-160 frames): final BA 18-19 iterations instead of 33-36, camera centres the same "
+        "to 0.1 mm; on the sample the same RMSE and median",
     )
     align_without_priors: bool = spec(
         False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
@@ -316,7 +322,7 @@ def _map_from_prior_poses(
     work_dir: Path,
     cfg: SfmConfig,
     timings: dict[str, float],
-) -> colmap.SparseModel:
+) -> tuple[colmap.SparseModel, list[dict[str, Any]]]:
     """Mapping without incremental registration: every frame starts at its UWB pose, points are
     triangulated from the verified matches with a ray tolerance wide enough for the UWB attitude
     error, then prior-weighted (robust) BA and strict re-triangulation alternate. The final BA of
@@ -340,14 +346,15 @@ def _map_from_prior_poses(
     t1 = time.perf_counter()
     timings["mapping_triangulate"] = t1 - t0
     timings["mapping_ba"] = 0.0
+    ba_reports = []
     for _ in range(cfg.prior_pose_rounds):
-        _prior_ba(model, db_path, cfg)
+        ba_reports.append(_prior_ba(model, db_path, cfg))
         t2 = time.perf_counter()
         timings["mapping_ba"] += t2 - t1
         model.triangulate(db_path, image_dir, scratch, strict)
         t1 = time.perf_counter()
         timings["mapping_triangulate"] += t1 - t2
-    return model
+    return model, ba_reports
 
 
 def run_sfm(
@@ -421,9 +428,13 @@ def run_sfm(
             pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
         counts = colmap.database_counts(db_path)
         pairing["verified_pairs"] = counts["verified_pairs"]
+        mapping_ba: list[dict[str, Any]] = []
         if from_prior_poses:
             sub: dict[str, float] = {}
-            models = [_map_from_prior_poses(frames, names, db_path, image_dir, work_dir, cfg, sub)]
+            prior_model, mapping_ba = _map_from_prior_poses(
+                frames, names, db_path, image_dir, work_dir, cfg, sub
+            )
+            models = [prior_model]
         else:
             models = colmap.incremental_map(
                 db_path,
@@ -509,6 +520,7 @@ def run_sfm(
         "georegistration": georeg,
         "metric": georeg != "none",
         "alignment": alignment,
+        "mapping_ba": mapping_ba,
         "final_ba": final_ba,
         "cameras": [{"model": c.model, "width": c.width, "height": c.height} for c in cam_specs],
         "keypoints": counts["keypoints"],

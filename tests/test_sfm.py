@@ -99,6 +99,12 @@ def test_artifacts_and_stats(prior_run) -> None:
     assert set(stats["timings_s"]) >= {"extract", "match_spatial", "match_sequential", "mapping", "total"}
     assert stats["pairing"]["spatial_pairs"] > 0 and stats["pairing"]["verified_pairs"] > 0
     assert stats["refined_minus_prior"]["position_m"]["median"] > 0.1  # the priors were 0.3 m off
+    # One intermediate prior BA per round, then the final one; both converge below the cap.
+    cfg = SfmConfig(**FAST)
+    assert stats["mapper"] == "prior_poses" and len(stats["mapping_ba"]) == cfg.prior_pose_rounds
+    for report in [*stats["mapping_ba"], stats["final_ba"]]:
+        assert report["usable"] and report["termination"] == "CONVERGENCE"
+        assert 0 < report["iterations"] < cfg.ba_max_num_iterations
     assert not list(res.model_dir.parent.glob(".*tmp*"))
 
 
