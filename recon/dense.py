@@ -89,11 +89,10 @@ class DenseConfig:
         "without it far terrain sets Poisson's octree and the structure comes out at 0.7 m cells",
     )
     structure_window: bool = spec(
-        False,
+        True,
         doc="when a pair's depth range needs more disparities than depth.max_num_disparities, search the "
         "structure's depths first, from the log's approximate structure model (ingest/structure.ply) "
-        "seen from the SfM poses (off: the window holds most sparse points). Off by default: on the white "
-        "sample it meshes more of the tower, but less accurately, and defect picks got worse",
+        "seen from the SfM poses; without a model the window holds most sparse points",
     )
     structure_margin: float = spec(
         0.15, lo=0.0, hi=0.9, doc="the structure's depth range in a view widened by this fraction each way"
