@@ -270,7 +270,7 @@ def interleaved_tasks(layout: RunLayout, baseline: Path, num_views: int | None, 
     import cv2
 
     from recon import depth as new_mod
-    from recon.dense import DenseConfig, _point_depths, structure_depth_ranges
+    from recon.dense import DenseConfig, _point_depths
     from recon.dense_views import select_neighbours
 
     mods = {"base": _load_depth_module(baseline, "bench_base_depth"), "new": new_mod}
@@ -283,10 +283,6 @@ def interleaved_tasks(layout: RunLayout, baseline: Path, num_views: int | None, 
     sel = select_neighbours(views, points, cfg.views)
     by_name = {v.name: v for v in views}
     names = sorted(sel.neighbours)
-    # This tree searches the structure's depths first (from the log's model), as run_dense does.
-    structure: dict[str, tuple[float, float]] = {}
-    if cfg.structure_window and layout.structure_ply.is_file():
-        structure = structure_depth_ranges(layout.structure_ply, views, cfg.structure_margin)
     picked = [names[i] for i in np.linspace(0, len(names) - 1, min(k, len(names))).round().astype(int)]
     need = sorted(set(picked) | {n.name for p in picked for n in sel.neighbours[p]} & set(names))
     images = layout.dense_workspace / "images"
@@ -303,16 +299,11 @@ def interleaved_tasks(layout: RunLayout, baseline: Path, num_views: int | None, 
             (o.name, images / o.name, o.K, o.world_from_cam, o.width, o.height)
             for o in (by_name[n.name] for n in sel.neighbours[name])
         )
-        rng, extra = sel.depth_range_m[name], {}
-        if lab == "new" and name in structure:
-            s_rng = structure[name]
-            rng = (min(rng[0], s_rng[0]), max(rng[1], s_rng[1]))
-            extra = {"structure_depth_m": s_rng}
         return m.PhotometricTask(
             name=name, image=images / name, K=v.K, world_from_cam=v.world_from_cam, width=v.width,
-            height=v.height, neighbours=nb, depth_range_m=rng,
+            height=v.height, neighbours=nb, depth_range_m=sel.depth_range_m[name],
             point_depths_m=_point_depths(v, points), out=path(lab, name, "photometric"),
-            cfg=m.DepthConfig(), **extra,
+            cfg=m.DepthConfig(),
         )  # fmt: skip
 
     def geo(lab: str, name: str) -> Any:

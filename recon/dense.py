@@ -7,12 +7,7 @@ Steps (each timed in the report):
 1. workspace: a COLMAP dense workspace under `layout.dense_workspace` from `layout.model_dir` and the
    original images — `undistort_images` when a camera has distortion, else the model and hard links
    (or copies) of the images, which is lossless and instant;
-2. views: neighbours and depth ranges per registered view from the sparse model (recon/dense_views.py),
-   widened to the structure's depths in the view where the log carried a structure model
-   (`structure_depth_ranges`; inspection views see the structure near and the terrain far, and the
-   sparse points are mostly terrain, a white structure having hardly any) and cut at the farthest depth of
-   the fusion box (fusion drops what lies beyond it). When a pair's range needs more disparities than
-   the cap, its SGBM window holds the structure's disparities first (recon.depth.disparity_window);
+2. views: neighbours and depth ranges per registered view from the sparse model (recon/dense_views.py);
 3. depth maps: CPU — SGBM pairs, then the geometric consistency pass (recon/depth.py) in a process pool
    of `num_workers`, each task loading its few images / maps and returning small stats, so memory stays
    bounded by the workers, not the number of views; CUDA (pycolmap.has_cuda) — COLMAP PatchMatch with
@@ -66,7 +61,7 @@ from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir
 from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig, build_mesh, fuse
 
-WORKSPACE_VERSION = 2  # bump when the maps' meaning changes
+WORKSPACE_VERSION = 1  # bump when the maps' meaning changes
 
 
 @dataclass(frozen=True)
@@ -87,15 +82,6 @@ class DenseConfig:
         hi=10000.0,
         doc="fuse only inside the registered cameras' box grown by this (0: everything); "
         "without it far terrain sets Poisson's octree and the structure comes out at 0.7 m cells",
-    )
-    structure_window: bool = spec(
-        True,
-        doc="when a pair's depth range needs more disparities than depth.max_num_disparities, search the "
-        "structure's depths first, from the log's approximate structure model (ingest/structure.ply) "
-        "seen from the SfM poses; without a model the window holds most sparse points",
-    )
-    structure_margin: float = spec(
-        0.15, lo=0.0, hi=0.9, doc="the structure's depth range in a view widened by this fraction each way"
     )
     fusion: FusionConfig = spec(default_factory=FusionConfig, doc="COLMAP stereo_fusion")
     mesh: MeshConfig = spec(default_factory=MeshConfig, doc="Poisson mesh, cleaning, web copy")
@@ -136,49 +122,8 @@ def _workspace_key(layout: RunLayout, cfg: DenseConfig, backend: str, names: Ite
         "selection": to_dict(cfg.views),
         "depth": to_dict(cfg.depth),
         "cuda": (cfg.cuda_max_image_size, cfg.cuda_window_radius),
-        "structure": _structure_digest(layout, cfg),
-        "roi": (cfg.roi_margin_m, cfg.fusion.bounding_box_m),  # bounds the depth search too
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:32]
-
-
-def _structure_digest(layout: RunLayout, cfg: DenseConfig) -> str | None:
-    if not cfg.structure_window or not layout.structure_ply.is_file():
-        return None
-    return f"{cfg.structure_margin}:" + hashlib.sha256(layout.structure_ply.read_bytes()).hexdigest()
-
-
-def structure_depth_ranges(
-    structure_ply: Path, views: Sequence[View], margin: float, grid_px: int = 16
-) -> dict[str, tuple[float, float]]:
-    """Per view: the (near, far) depth in metres along +z_cam of the structure model where a coarse grid of
-    rays (one every `grid_px` pixels) hits it, widened by `margin` each way; views that do not see it are
-    left out. Ray cast with Open3D (RaycastingScene, CPU) from the views' (SfM) poses. The model is the
-    log's approximate one: it only places the disparity search, so centimetres do not matter."""
-    import open3d as o3d
-    import trimesh
-
-    mesh = trimesh.load(Path(structure_ply), process=False, force="mesh")
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        return {}
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
-    )
-    out: dict[str, tuple[float, float]] = {}
-    for v in views:
-        u, r = np.meshgrid(
-            np.arange(0, v.width, grid_px, dtype=float), np.arange(0, v.height, grid_px, dtype=float)
-        )
-        pix = np.stack([u.ravel(), r.ravel(), np.ones(u.size)], axis=1)
-        d_cam = pix @ np.linalg.inv(v.K).T  # z = 1: the hit distance t is the depth along +z_cam
-        rays = np.hstack([np.broadcast_to(v.centre_m, d_cam.shape), d_cam @ v.world_from_cam[:3, :3].T])
-        t = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        t = t[np.isfinite(t) & (t > 0)]
-        if t.size:
-            out[v.name] = (float(t.min()) * (1.0 - margin), float(t.max()) * (1.0 + margin))
-    return out
 
 
 def _key_path(workspace: Path) -> Path:
@@ -282,19 +227,8 @@ def _cpu_maps(
     cfg: DenseConfig,
     advance: Callable[[int], None],
     timings: dict[str, float],
-    structure: dict[str, tuple[float, float]],
-    far_limits: dict[str, float],
 ) -> tuple[list[TaskStats], list[TaskStats]]:
     images = workspace / "images"
-
-    def search_range(name: str) -> tuple[float, float]:
-        near, far = sel.depth_range_m[name]
-        if name in structure:  # the sparse points can miss the (white) structure: its range too
-            near, far = min(near, structure[name][0]), max(far, structure[name][1])
-        if near < far_limits.get(name, np.inf) < far:  # fusion drops what lies beyond its box
-            far = far_limits[name]
-        return near, far
-
     photo = [
         PhotometricTask(
             name=name,
@@ -314,12 +248,11 @@ def _cpu_maps(
                 )
                 for n in nbrs
             ),
-            depth_range_m=search_range(name),
+            depth_range_m=sel.depth_range_m[name],
             point_depths_m=_point_depths(views[name], points),
             out=depth_mod.depth_map_path(workspace, name, "photometric"),
             cfg=cfg.depth,
             done=depth_mod.depth_map_path(workspace, name, "geometric"),
-            structure_depth_m=structure.get(name),
         )
         for name, nbrs in sel.neighbours.items()
     ]
@@ -460,7 +393,6 @@ def run_dense(
     skipped = 2 * (len(registered) - len(sel.neighbours))
     step(skipped)
 
-    fusion_cfg = _fusion_with_box(cfg, frames, registered)
     if backend == "cuda":
         t0 = time.perf_counter()
         _cuda_maps(ws, sel, cfg, layout.colmap_log)
@@ -468,16 +400,7 @@ def run_dense(
         step(2 * len(sel.neighbours))
         geo_stats: list[TaskStats] = []
     else:
-        structure: dict[str, tuple[float, float]] = {}
-        if cfg.structure_window and layout.structure_ply.is_file():
-            t0 = time.perf_counter()
-            structure = structure_depth_ranges(
-                layout.structure_ply, [views[n] for n in sel.neighbours], cfg.structure_margin
-            )
-            timings["structure_ranges"] = time.perf_counter() - t0
-        report["views_structure_range"] = len(structure)
-        far_limits = _box_far_depths(fusion_cfg.bounding_box_m, [views[n] for n in sel.neighbours])
-        photo_stats, geo_stats = _cpu_maps(ws, views, points, sel, cfg, step, timings, structure, far_limits)
+        photo_stats, geo_stats = _cpu_maps(ws, views, points, sel, cfg, step, timings)
         per_view = {s.name: s.seconds for s in photo_stats if not s.skipped}
         for s in geo_stats:
             if not s.skipped and s.name in per_view:
@@ -502,6 +425,11 @@ def run_dense(
         timings["total"] = time.perf_counter() - t_all
         return report, warnings
 
+    fusion_cfg = cfg.fusion
+    if fusion_cfg.bounding_box_m is None and cfg.roi_margin_m > 0:
+        centres = np.array([f.world_from_cam[:3, 3] for f in frames if image_name(f) in registered])
+        lo, hi = centres.min(axis=0) - cfg.roi_margin_m, centres.max(axis=0) + cfg.roi_margin_m
+        fusion_cfg = dataclasses.replace(fusion_cfg, bounding_box_m=(*lo.tolist(), *hi.tolist()))
     report["fusion_box_m"] = fusion_cfg.bounding_box_m
     try:
         with colmap_log(layout.colmap_log):
@@ -533,29 +461,6 @@ def run_dense(
         warnings.append("dense: the mesh came out empty; the fused cloud is the dense result")
     timings["total"] = time.perf_counter() - t_all
     return report, warnings
-
-
-def _fusion_with_box(cfg: DenseConfig, frames: Sequence[FrameRecord], registered: set[str]) -> FusionConfig:
-    """The fusion settings with the region of interest: the registered cameras' box grown by
-    `roi_margin_m`, unless a box is configured or the margin is 0."""
-    fusion_cfg = cfg.fusion
-    if fusion_cfg.bounding_box_m is None and cfg.roi_margin_m > 0:
-        centres = np.array([f.world_from_cam[:3, 3] for f in frames if image_name(f) in registered])
-        lo, hi = centres.min(axis=0) - cfg.roi_margin_m, centres.max(axis=0) + cfg.roi_margin_m
-        fusion_cfg = dataclasses.replace(fusion_cfg, bounding_box_m=(*lo.tolist(), *hi.tolist()))
-    return fusion_cfg
-
-
-def _box_far_depths(box_m: Sequence[float] | None, views: Sequence[View]) -> dict[str, float]:
-    """Per view: the largest depth (along +z_cam) of a point inside the box (min xyz, max xyz), the
-    farthest of its corners; nothing without a box."""
-    if box_m is None:
-        return {}
-    lo, hi = np.asarray(box_m[:3], dtype=float), np.asarray(box_m[3:], dtype=float)
-    corners = np.array(
-        [[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
-    )
-    return {v.name: float(np.max(v.depths_m(corners))) for v in views}
 
 
 def _rel(layout: RunLayout, p: Path | None) -> str | None:

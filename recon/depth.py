@@ -282,15 +282,12 @@ def pair_depth(
     depth_range_m: tuple[float, float],
     cfg: DepthConfig,
     point_depths_m: F64 | None = None,
-    priority_depth_m: tuple[float, float] | None = None,
 ) -> tuple[F32, PairStats]:
     """Depth (H, W) of the reference view from SGBM on the rectified pair; 0 where none. K_ref, K_nbr
     are the OpenCV intrinsics of the image arrays; the output pixel (c, r) holds the depth along
     the ray through OpenCV (c - 0.5, r - 0.5), the map convention of COLMAP's fusion (`MapGrid`).
     When the depth range needs more than `max_num_disparities`, the search window is the one that
-    holds most of `point_depths_m` (the view's sparse points), else the near end; with
-    `priority_depth_m` (the structure's (near, far) in this view) among the windows that hold the
-    structure's disparities (`disparity_window`).
+    holds most of `point_depths_m` (the view's sparse points), else the near end.
 
     The pair is rectified with `stereoRectify` (zero disparity at infinity); a mostly vertical baseline
     is matched on transposed images and a neighbour on the left on mirrored ones, so SGBM always sees
@@ -304,15 +301,57 @@ def pair_depth(
     depth edges)."""
     t0 = time.perf_counter()
     h, w = ref.shape
-    rect = rectify_pair(K_ref, K_nbr, w, h, nbr_from_ref, cfg)
-    if rect is None:  # rectification degenerated (baseline close to an optical axis): no usable pair
+    R = np.asarray(nbr_from_ref[:3, :3], dtype=float)
+    T = np.asarray(nbr_from_ref[:3, 3], dtype=float).reshape(3, 1)
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(
+        K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0
+    )
+    # Rectification turns both image planes (in-plane for a diagonal baseline, out of plane when the
+    # baseline leaves the image plane); alpha = 1 keeps every pixel by zooming out. Grow the output
+    # (up to max_rectified_growth per side) so the rectified focal length stays near the original.
+    grow = min(float(min(K_ref[0, 0], K_nbr[0, 0]) / max(P1[0, 0], 1e-9)), cfg.max_rectified_growth)
+    size = (w, h)
+    if grow > 1.02:
+        size = (int(math.ceil(w * grow)), int(math.ceil(h * grow)))
+        R1, R2, P1, P2, *_ = cv2.stereoRectify(
+            K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0,
+            newImageSize=size,
+        )  # fmt: skip
+    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
+    f = float(P1[0, 0])
+    if not f > 0.5 * min(K_ref[0, 0], K_nbr[0, 0]):
+        # Rectification degenerated (baseline close to an optical axis): no usable pair.
         return np.zeros((h, w), np.float32), PairStats(0, 0, False, time.perf_counter() - t0)
-    window = disparity_window(rect, K_ref, w, h, depth_range_m, cfg, point_depths_m, priority_depth_m)
-    if window is None:  # the whole range is farther than the smallest usable disparity
+    tx = float(P2[1, 3] if vertical else P2[0, 3]) / f  # rectified baseline, signed, m
+    mirror = tx > 0
+    baseline_m = abs(tx)
+
+    # Image pixel -> SGBM pixel: rectifying homography, then transpose and / or mirror.
+    sgbm_w, sgbm_h = (size[1], size[0]) if vertical else size
+    S = np.eye(3)
+    if vertical:
+        S = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    if mirror:
+        S = np.array([[-1.0, 0.0, sgbm_w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ S
+    H_ref = S @ P1[:3, :3] @ R1 @ np.linalg.inv(K_ref)
+    H_nbr = S @ P2[:3, :3] @ R2 @ np.linalg.inv(K_nbr)
+
+    # Disparity range: depth in the rectified frame is the reference depth times (R1 ray)_z; bound it
+    # over the image corners and centre.
+    rays = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [w / 2, h / 2, 1]], float)
+    rz = (rays @ np.linalg.inv(K_ref).T @ R1.T)[:, 2]
+    near, far = depth_range_m
+    d_hi = f * baseline_m / (near * max(float(rz.min()), 1e-3))
+    d_lo = f * baseline_m / (far * float(rz.max()))
+    d_lo = max(d_lo, cfg.min_disparity_px)
+    if not d_hi > d_lo:  # the whole range is farther than the smallest usable disparity
         return np.zeros((h, w), np.float32), PairStats(0, 0, False, time.perf_counter() - t0)
-    min_disp, num, capped = window
-    R1, f, baseline_m, H_ref, H_nbr = rect.R1, rect.f, rect.baseline_m, rect.H_ref, rect.H_nbr
-    sgbm_w, sgbm_h = rect.sgbm_w, rect.sgbm_h
+    min_disp = int(math.floor(d_lo))
+    num = max(16, int(math.ceil((d_hi - min_disp + 1) / 16.0) * 16))
+    capped = num > cfg.max_num_disparities
+    if capped:
+        num = cfg.max_num_disparities
+        min_disp = _best_window(f * baseline_m, point_depths_m, d_lo, d_hi, num)
     if min_disp >= sgbm_w:
         return np.zeros((h, w), np.float32), PairStats(num, min_disp, capped, time.perf_counter() - t0)
 
@@ -381,103 +420,6 @@ def pair_depth(
     return depth.astype(np.float32, copy=False), PairStats(num, min_disp, capped, time.perf_counter() - t0)
 
 
-@dataclass(frozen=True)
-class Rectified:
-    """A rectified pair as SGBM sees it: image pixel -> SGBM pixel homographies (rectification, then
-    transpose for a vertical baseline, mirror for a neighbour on the left), the rectified focal length
-    and baseline, the rotation R1 of the reference into the rectified frame."""
-
-    R1: F64
-    f: float  # rectified focal length, px
-    baseline_m: float
-    H_ref: F64
-    H_nbr: F64
-    sgbm_w: int
-    sgbm_h: int
-
-
-def rectify_pair(
-    K_ref: F64, K_nbr: F64, w: int, h: int, nbr_from_ref: F64, cfg: DepthConfig
-) -> Rectified | None:
-    """`stereoRectify` (zero disparity at infinity) of a w x h reference and its neighbour, with the
-    transposition / mirroring that makes SGBM see the reference on the left with positive disparities;
-    None when rectification degenerates (baseline close to an optical axis)."""
-    R = np.asarray(nbr_from_ref[:3, :3], dtype=float)
-    T = np.asarray(nbr_from_ref[:3, 3], dtype=float).reshape(3, 1)
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(
-        K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0
-    )
-    # Rectification turns both image planes (in-plane for a diagonal baseline, out of plane when the
-    # baseline leaves the image plane); alpha = 1 keeps every pixel by zooming out. Grow the output
-    # (up to max_rectified_growth per side) so the rectified focal length stays near the original.
-    grow = min(float(min(K_ref[0, 0], K_nbr[0, 0]) / max(P1[0, 0], 1e-9)), cfg.max_rectified_growth)
-    size = (w, h)
-    if grow > 1.02:
-        size = (int(math.ceil(w * grow)), int(math.ceil(h * grow)))
-        R1, R2, P1, P2, *_ = cv2.stereoRectify(
-            K_ref, None, K_nbr, None, (w, h), R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=1.0,
-            newImageSize=size,
-        )  # fmt: skip
-    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
-    f = float(P1[0, 0])
-    if not f > 0.5 * min(K_ref[0, 0], K_nbr[0, 0]):
-        return None
-    tx = float(P2[1, 3] if vertical else P2[0, 3]) / f  # rectified baseline, signed, m
-    mirror = tx > 0
-    sgbm_w, sgbm_h = (size[1], size[0]) if vertical else size
-    S = np.eye(3)
-    if vertical:
-        S = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    if mirror:
-        S = np.array([[-1.0, 0.0, sgbm_w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ S
-    H_ref = S @ P1[:3, :3] @ R1 @ np.linalg.inv(K_ref)
-    H_nbr = S @ P2[:3, :3] @ R2 @ np.linalg.inv(K_nbr)
-    return Rectified(np.asarray(R1, float), f, abs(tx), H_ref, H_nbr, int(sgbm_w), int(sgbm_h))
-
-
-def disparity_window(
-    rect: Rectified,
-    K_ref: F64,
-    w: int,
-    h: int,
-    depth_range_m: tuple[float, float],
-    cfg: DepthConfig,
-    point_depths_m: F64 | None = None,
-    priority_depth_m: tuple[float, float] | None = None,
-) -> tuple[int, int, bool] | None:
-    """(min_disp, num, capped): the SGBM search [min_disp, min_disp + num) in rectified pixels for the
-    reference depth range; None when the whole range is farther than `min_disparity_px`. When the range
-    needs more than `max_num_disparities` (capped), the window holds the disparities of
-    `priority_depth_m` (the structure's (near, far) in the reference, when known; its near end when
-    they alone need more), then as many `point_depths_m` (sparse points) as it can."""
-    # Depth in the rectified frame is the reference depth times (R1 ray)_z; bound it over the image
-    # corners and centre.
-    rays = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [w / 2, h / 2, 1]], float)
-    rz = (rays @ np.linalg.inv(K_ref).T @ rect.R1.T)[:, 2]
-    rz_lo, rz_hi = max(float(rz.min()), 1e-3), float(rz.max())
-    fb = rect.f * rect.baseline_m
-    near, far = depth_range_m
-    d_hi = fb / (near * rz_lo)
-    d_lo = max(fb / (far * rz_hi), cfg.min_disparity_px)
-    if not d_hi > d_lo:
-        return None
-    min_disp = int(math.floor(d_lo))
-    num = max(16, int(math.ceil((d_hi - min_disp + 1) / 16.0) * 16))
-    capped = num > cfg.max_num_disparities
-    if capped:
-        num = cfg.max_num_disparities
-        lo, hi = int(math.floor(d_lo)), max(int(math.ceil(d_hi)) + 1 - num, 0)
-        if priority_depth_m is not None:
-            # The structure first: the window must hold its disparities (its near end when they alone
-            # exceed the cap); the room left goes to the sparse points (mostly terrain farther away).
-            p_hi = fb / (priority_depth_m[0] * rz_lo)
-            p_lo = max(fb / (priority_depth_m[1] * rz_hi), d_lo)
-            top = int(math.ceil(min(p_hi, d_hi))) + 1 - num
-            lo, hi = max(lo, top), max(min(hi, int(math.floor(p_lo))), top)
-        min_disp = _best_window(fb, point_depths_m, lo, hi, num)
-    return min_disp, num, capped
-
-
 def _footprint(H: F64, w: int, h: int) -> tuple[int, int, int, int]:
     """Column and row bounds [c0, c1), [r0, r1) of a w x h image's pixels (edges at -0.5 and w - 0.5)
     mapped by the homography H."""
@@ -492,16 +434,16 @@ def _translate(dx: float, dy: float) -> F64:
     return np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
 
 
-def _best_window(fb: float, point_depths_m: F64 | None, start_lo: int, start_hi: int, num: int) -> int:
-    """Start in [start_lo, start_hi] of the `num`-wide disparity window holding most sparse points
-    (disparity = fb / depth); the nearest (largest) start without points."""
-    top = max(start_hi, start_lo)
+def _best_window(fb: float, point_depths_m: F64 | None, d_lo: float, d_hi: float, num: int) -> int:
+    """Start of the `num`-wide disparity window inside [d_lo, d_hi] holding most sparse points
+    (disparity = fb / depth); the near end without points."""
+    top = max(int(math.ceil(d_hi)) + 1 - num, 0)
     if point_depths_m is None or len(point_depths_m) == 0:
         return top
     d = np.sort(fb / np.asarray(point_depths_m, dtype=float))
-    starts = np.unique(np.clip(np.floor(d).astype(int), start_lo, top))
+    starts = np.clip(np.floor(d).astype(int), int(math.floor(d_lo)), top)
     counts = np.searchsorted(d, starts + num, side="left") - np.searchsorted(d, starts, side="left")
-    return int(starts[::-1][int(np.argmax(counts[::-1]))])
+    return int(starts[int(np.argmax(counts))])
 
 
 # --------------------------------------------------------------------------- combining and filtering
@@ -672,7 +614,6 @@ class PhotometricTask:
     out: Path
     cfg: DepthConfig
     done: Path | None = None  # the view's final (geometric) map: when it exists there is nothing to do
-    structure_depth_m: tuple[float, float] | None = None  # the structure's (near, far): searched first
 
 
 @dataclass(frozen=True)
@@ -712,15 +653,7 @@ def photometric_task(task: PhotometricTask) -> TaskStats:
         nbr = load_scaled(path, grid_n, cfg.clahe_clip)
         nbr_from_ref = np.linalg.inv(world_from_n) @ task.world_from_cam
         d, st = pair_depth(
-            ref,
-            nbr,
-            grid.image_K,
-            grid_n.image_K,
-            nbr_from_ref,
-            task.depth_range_m,
-            cfg,
-            task.point_depths_m,
-            task.structure_depth_m,
+            ref, nbr, grid.image_K, grid_n.image_K, nbr_from_ref, task.depth_range_m, cfg, task.point_depths_m
         )
         depths.append(d)
         capped += st.capped

@@ -15,7 +15,7 @@ import pytest
 
 from aerial_common.errors import UserError
 from recon import depth as dm
-from recon.dense import DenseConfig, resolve_backend, run_dense, structure_depth_ranges
+from recon.dense import DenseConfig, resolve_backend, run_dense
 from recon.dense_views import View, ViewSelectionConfig, select_neighbours
 from recon.depth import DepthConfig, pixel_rays
 from recon.frames import FrameRecord
@@ -294,42 +294,3 @@ def test_workspace_undistorts_a_distorted_model(world, tmp_path: Path) -> None:
     assert len(views) == 3 and len(points) > 0
     assert all((ws / "images" / v.name).is_file() for v in views)
     assert prepare_workspace(tmp_path / "model", ds.image_dir, ws, "k1")  # same key: kept
-
-
-def test_structure_depth_ranges_from_the_model(tmp_path: Path) -> None:
-    """The structure's depth range per view from its model: a wall 10 m ahead, slanted so that its
-    depth spans 8-12 m over the image; a view looking away is left out."""
-    import trimesh
-
-    # Wall x in [-20, 20], depth z = 10 + 0.2 x (camera frame = site frame for the first view).
-    v = np.array([[-20, -20, 6.0], [20, -20, 14.0], [20, 20, 14.0], [-20, 20, 6.0]])
-    path = tmp_path / "structure.ply"
-    trimesh.Trimesh(vertices=v, faces=[[0, 1, 2], [0, 2, 3]], process=False).export(path)
-    K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])
-    ahead = View("ahead", K, W, H, np.eye(4))
-    away = np.eye(4)
-    away[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking along -z
-    ranges = structure_depth_ranges(path, [ahead, View("away", K, W, H, away)], margin=0.1, grid_px=1)
-    assert set(ranges) == {"ahead"}
-    # Image columns 0..319 see x/z = (c - 159.5)/200: depth 10 / (1 - 0.2 (c - 159.5)/200).
-    z_near = 10.0 / (1.0 + 0.2 * 159.5 / 200.0)
-    z_far = 10.0 / (1.0 - 0.2 * 159.5 / 200.0)
-    near, far = ranges["ahead"]
-    assert near == pytest.approx(0.9 * z_near, rel=0.005)
-    assert far == pytest.approx(1.1 * z_far, rel=0.005)
-
-
-def test_search_stops_at_the_far_side_of_the_fusion_box() -> None:
-    """Depths beyond the fusion box are fused away: the farthest box corner along the view's axis
-    bounds the search (a view at the origin looking +z into a box whose far face is at z = 10 m; turned
-    by 90° about y it looks along +x, where the box reaches 3 m)."""
-    from recon.dense import _box_far_depths
-
-    K = np.array([[200.0, 0, 159.5], [0, 200.0, 119.5], [0, 0, 1]])
-    side = np.eye(4)
-    side[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # camera z = world x
-    far = _box_far_depths(
-        (-2.0, -1.0, 5.0, 3.0, 1.0, 10.0), [View("z", K, W, H, np.eye(4)), View("x", K, W, H, side)]
-    )
-    assert far == pytest.approx({"z": 10.0, "x": 3.0})
-    assert _box_far_depths(None, [View("z", K, W, H, np.eye(4))]) == {}
