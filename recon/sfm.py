@@ -136,12 +136,12 @@ class SfmConfig:
     reprojection_loss_scale_px: float = spec(1.0, lo=0.01, hi=100.0)
     ba_max_num_iterations: int = spec(100, lo=1, hi=10000, doc="final (and prior_poses) BA iteration cap")
     ba_function_tolerance: float = spec(
-        1e-5,
+        1e-6,
         lo=0.0,
         hi=0.1,
-        doc="relative cost change that ends those BAs (COLMAP: 0; Ceres: 1e-6). Measured at 1e-5 on the "
-        "bench (40-160 frames): final BA 18-19 iterations instead of 33-36, camera centres the same "
-        "to 0.1 mm; on the sample the same RMSE and median",
+        doc="relative cost change that ends those BAs (COLMAP: 0; Ceres: 1e-6). 1e-5 halves the "
+        "iterations with the same camera RMSE, but on the sample defect picks through the dense mesh got "
+        "worse in 4 fresh runs (3.1-3.8 cm median against 2.5-2.6 cm at 1e-6)",
     )
     align_without_priors: bool = spec(
         False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
