@@ -140,8 +140,8 @@ class SfmConfig:
         lo=0.0,
         hi=0.1,
         doc="relative cost change that ends those BAs (COLMAP: 0; Ceres: 1e-6). 1e-5 halves the "
-        "iterations with the same camera RMSE, but on the sample defect picks through the dense mesh got "
-        "worse in 4 fresh runs (3.1-3.8 cm median against 2.5-2.6 cm at 1e-6)",
+        "iterations with the same camera RMSE; on the sample, defect picks through the dense mesh were "
+        "3.1-3.8 cm median in 4 fresh runs at 1e-5 against 2.6-3.0 cm in 2 at 1e-6 (runs vary)",
     )
     align_without_priors: bool = spec(
         False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
