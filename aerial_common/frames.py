@@ -12,6 +12,7 @@ Built on scipy's `Rotation`; nothing here re-implements what it does.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,10 @@ def skew(v: ArrayLike) -> F64:
 
 
 def wrap_angle(a: ArrayLike) -> F64 | float:
-    """Wrap angle(s) to [-pi, pi)."""
+    """Wrap angle(s) to [-pi, pi). A Python float stays a float (same arithmetic, no array round trip:
+    the controllers call this every step)."""
+    if isinstance(a, float):
+        return (a + math.pi) % (2.0 * math.pi) - math.pi
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 

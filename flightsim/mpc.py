@@ -61,6 +61,7 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import ConfigError
+from aerial_common.frames import wrap_angle
 from flightsim.interfaces import AttitudeCommand, NavEstimate, Reference
 
 F64 = NDArray[np.float64]
@@ -644,14 +645,14 @@ class LinearMpc:
         return cmd
 
     def _command(self, u0: F64, yaw_est: float, cos_tilt_est: float, yaw_ref: float) -> AttitudeCommand:
-        """`cos_tilt_est`: R₂₂ of the estimated attitude, cos φ̂ cos θ̂. Plain floats (wrap_angle's
-        arithmetic written out): this runs at the control rate on 3-vectors."""
+        """`cos_tilt_est`: R₂₂ of the estimated attitude, cos φ̂ cos θ̂. Plain floats: this runs at
+        the control rate on 3-vectors."""
         cfg = self.cfg
         if self._yaw_cmd is None:
             self._yaw_cmd = yaw_est
         step = cfg.max_yaw_rate_radps * self.period_s
-        err = _wrap(yaw_ref - self._yaw_cmd)
-        self._yaw_cmd = _wrap(self._yaw_cmd + min(max(err, -step), step))
+        err = wrap_angle(yaw_ref - self._yaw_cmd)
+        self._yaw_cmd = wrap_angle(self._yaw_cmd + min(max(err, -step), step))
 
         # Thrust direction chosen in the estimated-heading frame, re-expressed in the commanded-yaw frame.
         roll_c, pitch_c, a_z = u0.tolist()
@@ -673,8 +674,3 @@ class LinearMpc:
         thrust = self.mass_kg * (self.gravity + a_z) / cos_tilt
         thrust = min(max(thrust, self.thrust_limits_n[0]), self.thrust_limits_n[1])
         return AttitudeCommand(roll_rad=roll_out, pitch_rad=pitch_out, yaw_rad=self._yaw_cmd, thrust_n=thrust)
-
-
-def _wrap(a: float) -> float:
-    """aerial_common.frames.wrap_angle on a Python float (same arithmetic, no array round trip)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
