@@ -83,12 +83,10 @@ def fly_and_log(
     structure, defects, scene = build_world(cfg)
     plan = plan_mission(structure, cfg.planner)
     result, writer, frames, shots = _fly_logged(cfg, structure, defects, scene, plan, log_path, progress)
-    camera = Camera(cfg.camera)
-    poses = np.array([m for _, _, m in shots]).reshape(-1, 4, 4)
+    camera, poses, views = _shot_views(cfg, structure, defects, shots)
     coverage = mission_coverage(
         structure, plan, camera, poses, cfg.log.camera_rate_hz, cfg.coverage, cfg.seed
     )
-    views = defect_views(structure, camera, poses, defects, cfg.coverage)
     return FlightLog(
         result=result,
         paths=list(writer.paths),
@@ -97,6 +95,18 @@ def fly_and_log(
         coverage=coverage,
         defect_views=views,
     )
+
+
+def _shot_views(
+    cfg: MissionConfig,
+    structure: Structure,
+    defects: list[Defect],
+    shots: list[tuple[str, float, np.ndarray]],
+) -> tuple[Camera, np.ndarray, dict[str, int]]:
+    """(camera, world_from_cam of every logged frame (N, 4, 4), how many frames see each defect)."""
+    camera = Camera(cfg.camera)
+    poses = np.array([m for _, _, m in shots]).reshape(-1, 4, 4)
+    return camera, poses, defect_views(structure, camera, poses, defects, cfg.coverage)
 
 
 def fly_revisit_and_log(
@@ -117,9 +127,7 @@ def fly_revisit_and_log(
     result, writer, frames, shots = _fly_logged(
         cfg, structure, defects, scene, revisit.plan, log_path, progress, frame_gate=gate
     )
-    camera = Camera(cfg.camera)
-    poses = np.array([m for _, _, m in shots]).reshape(-1, 4, 4)
-    views = defect_views(structure, camera, poses, defects, cfg.coverage)
+    camera, _, views = _shot_views(cfg, structure, defects, shots)
     report = revisit_report(revisit, result.agents[0], camera, structure, shots)
     return RevisitFlight(
         result=result,
