@@ -73,6 +73,8 @@ class FrameRecord:
     position_cov_prior: F64 | None = None  # 3x3 camera-centre covariance, m²; None: use the config σ
     status: FrameStatus = "pending"
     world_from_cam_refined: F64 | None = None  # 4x4 site frame, set only when status == "registered"
+    # 4x4: the logged estimator's pose, kept when the prior is ingest's smoothed trajectory instead
+    world_from_cam_estimator: F64 | None = None
 
     def __post_init__(self) -> None:
         if not self.frame_id or self.frame_id != self.frame_id.strip():
@@ -99,6 +101,11 @@ class FrameRecord:
             self,
             "world_from_cam_refined",
             _mat(self.world_from_cam_refined, (4, 4), f"{self.frame_id}: refined pose"),
+        )
+        object.__setattr__(
+            self,
+            "world_from_cam_estimator",
+            _mat(self.world_from_cam_estimator, (4, 4), f"{self.frame_id}: estimator pose"),
         )
         object.__setattr__(self, "t_s", float(self.t_s))
 
@@ -218,6 +225,7 @@ def frame_to_dict(frame: FrameRecord) -> dict[str, Any]:
         "world_from_cam_prior": _list(frame.world_from_cam_prior),
         "position_cov_prior": _list(frame.position_cov_prior),
         "world_from_cam_refined": _list(frame.world_from_cam_refined),
+        "world_from_cam_estimator": _list(frame.world_from_cam_estimator),
     }
     return d
 
@@ -237,6 +245,7 @@ def frame_from_dict(d: dict[str, Any]) -> FrameRecord:
             position_cov_prior=d.get("position_cov_prior"),
             status=d.get("status", "pending"),
             world_from_cam_refined=d.get("world_from_cam_refined"),
+            world_from_cam_estimator=d.get("world_from_cam_estimator"),
         )
     except KeyError as exc:
         raise ValueError(f"frame record {d.get('frame_id', '?')!r} lacks the field {exc.args[0]!r}") from None
@@ -283,6 +292,7 @@ CSV_COLUMNS: tuple[str, ...] = (
     *(f"prior_{c}" for c in _POSE_COLS),
     *(f"prior_cov_{a}{b}" for a, b in ("xx", "xy", "xz", "yy", "yz", "zz")),
     *(f"refined_{c}" for c in _POSE_COLS),
+    *(f"estimator_{c}" for c in _POSE_COLS),
 )
 _COV_IDX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
@@ -292,7 +302,7 @@ def _fmt(v: float) -> str:
 
 
 def frame_to_row(frame: FrameRecord) -> dict[str, str]:
-    """One CSV row: time, agent, status, calibration, prior and refined pose (position + xyzw)."""
+    """One CSV row: time, agent, status, calibration, prior, refined and estimator pose (position + xyzw)."""
     row = {
         "frame_id": frame.frame_id,
         "agent": frame.agent,
@@ -313,7 +323,12 @@ def frame_to_row(frame: FrameRecord) -> dict[str, str]:
         row[key] = _fmt(val)
     if frame.dist.size == 4:
         row["k3"] = ""
-    for prefix, pose in (("prior", frame.world_from_cam_prior), ("refined", frame.world_from_cam_refined)):
+    poses = (
+        ("prior", frame.world_from_cam_prior),
+        ("refined", frame.world_from_cam_refined),
+        ("estimator", frame.world_from_cam_estimator),
+    )
+    for prefix, pose in poses:
         if pose is None:
             row.update({f"{prefix}_{c}": "" for c in _POSE_COLS})
         else:
@@ -327,7 +342,7 @@ def frame_to_row(frame: FrameRecord) -> dict[str, str]:
 
 def frame_from_row(row: dict[str, str]) -> FrameRecord:
     def pose(prefix: str) -> F64 | None:
-        vals = [row[f"{prefix}_{c}"] for c in _POSE_COLS]
+        vals = [row.get(f"{prefix}_{c}", "") for c in _POSE_COLS]
         if all(v == "" for v in vals):
             return None
         v = [float(x) for x in vals]
@@ -359,6 +374,7 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
         position_cov_prior=cov,
         status=row["status"],  # type: ignore[arg-type]
         world_from_cam_refined=pose("refined"),
+        world_from_cam_estimator=pose("estimator"),
     )
 
 
@@ -380,7 +396,9 @@ def read_frames_csv(path: Path) -> list[FrameRecord]:
     try:
         with path.open(newline="", encoding="utf-8") as f:
             reader = csv.DictReader(f)
-            missing = set(CSV_COLUMNS) - set(reader.fieldnames or ())
+            # The estimator columns came later and are optional (a table without a smoothed prior).
+            required = {c for c in CSV_COLUMNS if not c.startswith("estimator_")}
+            missing = required - set(reader.fieldnames or ())
             if missing:
                 raise ValueError(f"missing columns: {', '.join(sorted(missing))}")
             return [frame_from_row(r) for r in reader]

@@ -24,6 +24,7 @@ Frames: site frame (z up, m); camera OpenCV; K in the OpenCV pixel-centre conven
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import shutil
@@ -34,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
 from numpy.typing import NDArray
 
 from aerial_common import logcontract as lc
@@ -44,6 +46,14 @@ from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
 from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
+from recon.smoother import (
+    Blocker,
+    ImuSeries,
+    RangeSeries,
+    SmootherConfig,
+    smooth_trajectory,
+    structure_blocker,
+)
 from recon.sources import AgentSource, plan_sources, static_topics, topic_list
 from recon.stored_images import StoredImage, store_image
 from recon.trajectories import AgentTrajectory, trajectories_doc
@@ -74,6 +84,9 @@ class IngestConfig:
     )
     verify_images: bool = spec(True, doc="decode each image (at 1/8 scale) to skip undecodable ones")
     read_ground_truth: bool = spec(True, doc="read /truth/* of simulated logs into ingest/truth.json")
+    smoother: SmootherConfig = spec(
+        default_factory=SmootherConfig, doc="recon.smoother: the pose priors re-estimated from IMU + UWB"
+    )
 
     def validate(self) -> None:
         if len(self.default_camera_translation_m) != 3:
@@ -162,6 +175,8 @@ class _AgentData:
     pose_transforms: dict[str, list[mr.TransformMsg]] = field(default_factory=lambda: defaultdict(list))
     truth: list[mr.PoseMsg] = field(default_factory=list)
     planned: mr.PathMsg | None = None  # the latest plan
+    imu: list[mr.ImuMsg] = field(default_factory=list)
+    ranges: list[mr.RangeMsg] = field(default_factory=list)
 
 
 def _resolve_agent_names(
@@ -232,6 +247,10 @@ def ingest(
             f"{paths[0]}: no pose topic (PoseWithCovarianceStamped, Odometry, PoseStamped, PoseInFrame, tf); "
             "running SfM without priors: the model is not metric and not in the site frame"
         )
+    anchors = {} if site is None else {int(k): np.asarray(v, float) for k, v in site.anchors_m.items()}
+    blocker = None
+    if cfg.smoother.enabled and cfg.smoother.map_line_of_sight and structure is not None:
+        blocker = _structure_blocker(structure, paths[0], warn)
     frames: list[FrameRecord] = []
     truth_poses: dict[str, list[list[float]]] = {}
     agent_reports = []
@@ -253,7 +272,7 @@ def ingest(
             rep["frames"] = 0
             agent_reports.append(rep)
             continue
-        fr, tr, r = _agent_frames(ad, b_from_c, t0_ns, has_priors, cfg, warn)
+        fr, tr, r = _agent_frames(ad, b_from_c, t0_ns, has_priors, cfg, warn, anchors, blocker)
         for f in {im.rel_path for im in ad.images} - {f.image_path for f in fr}:
             (tmp / f).unlink(missing_ok=True)
         frames.extend(fr)
@@ -372,6 +391,8 @@ def _read_log(
     by_pose = defaultdict(list)
     by_truth = defaultdict(list)
     by_path = defaultdict(list)
+    by_imu = defaultdict(list)
+    by_range = defaultdict(list)
     for ad in data.values():
         s = ad.source
         if s.calibration_topic:
@@ -382,8 +403,12 @@ def _read_log(
             by_truth[s.truth_topic].append(ad)
         if s.path_topic:
             by_path[s.path_topic].append(ad)
+        if cfg.smoother.enabled and s.imu_topic and s.range_topic:
+            by_imu[s.imu_topic].append(ad)
+            by_range[s.range_topic].append(ad)
     stat_topics = set(static_topics(index))
     topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | set(by_path) | stat_topics
+    topics |= set(by_imu) | set(by_range)
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
     with mr.McapLog(path) as log:
@@ -425,6 +450,12 @@ def _read_log(
                 for ad in by_path.get(m.topic, ()):
                     if ad.planned is None or m.log_ns >= ad.planned.log_ns:
                         ad.planned = m
+            elif isinstance(m, mr.ImuMsg):
+                for ad in by_imu.get(m.topic, ()):
+                    ad.imu.append(m)
+            elif isinstance(m, mr.RangeMsg):
+                for ad in by_range.get(m.topic, ()):
+                    ad.ranges.append(m)
         rr = log.read_report
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
         dfs: list[dict[str, Any]] = []
@@ -507,6 +538,58 @@ def _pose_track(ad: _AgentData) -> PoseTrack | None:
     return None
 
 
+def _structure_blocker(ply: bytes, log: Path, warn: Callable[[str], None]) -> Blocker | None:
+    try:
+        mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False, force="mesh")
+        return structure_blocker(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    except Exception as exc:  # a damaged attachment costs the map test, not the run
+        warn(
+            f"{log}: {lc.ATTACHMENT_STRUCTURE_PLY}: unreadable ({exc}); "
+            "UWB ranges are not tested for line of sight"
+        )
+        return None
+
+
+def _smoothed(
+    ad: _AgentData,
+    track: PoseTrack,
+    query_ns: NDArray[np.int64],
+    cfg: IngestConfig,
+    anchors: dict[int, F64],
+    blocker: Blocker | None,
+    warn: Callable[[str], None],
+) -> tuple[Any, dict[str, Any]]:
+    """The smoothed poses at `query_ns` (None when the log cannot carry the smoother) and its report."""
+    s = ad.source
+    if not (ad.imu and ad.ranges):
+        return None, {"used": False, "reason": "no IMU and UWB range topics"}
+    if not anchors:
+        return None, {"used": False, "reason": "no anchor positions (site metadata)"}
+    imu = sorted(ad.imu, key=lambda m: m.stamp_ns)
+    t_imu, first = np.unique(np.array([m.stamp_ns for m in imu], dtype=np.int64), return_index=True)
+    imu_series = ImuSeries(
+        t_imu,
+        np.array([imu[i].gyro_radps for i in first]).reshape(-1, 3),
+        np.array([imu[i].accel_mps2 for i in first]).reshape(-1, 3),
+    )
+    rng = ad.ranges
+    ranges = RangeSeries(
+        np.array([m.stamp_ns for m in rng], dtype=np.int64),
+        np.array([m.anchor_id for m in rng], dtype=np.int64),
+        np.array([m.range_m for m in rng], dtype=float),
+        np.array([m.sigma_m for m in rng], dtype=float),
+    )
+    try:
+        sm = smooth_trajectory(track, imu_series, ranges, anchors, query_ns, cfg.smoother, blocker)
+    except RuntimeError as exc:  # GTSAM: an indeterminate system (e.g. ranges to too few anchors)
+        warn(f"{s.log}: agent {s.agent}: the UWB-inertial smoother failed ({exc}); the logged poses are kept")
+        return None, {"used": False, "reason": str(exc)}
+    if sm is None:
+        warn(f"{s.log}: agent {s.agent}: too little IMU / UWB data to smooth; the logged poses are kept")
+        return None, {"used": False, "reason": "too little IMU / UWB data"}
+    return sm, {"used": True, **sm.report}
+
+
 def _agent_frames(
     ad: _AgentData,
     b_from_c: RigidTransform,
@@ -514,6 +597,8 @@ def _agent_frames(
     has_priors: bool,
     cfg: IngestConfig,
     warn: Callable[[str], None],
+    anchors: dict[int, F64] | None = None,
+    blocker: Blocker | None = None,
 ) -> tuple[list[FrameRecord], dict[str, list[list[float]]], dict[str, Any]]:
     s = ad.source
     images = sorted(ad.images, key=lambda im: im.stamp_ns)
@@ -526,6 +611,7 @@ def _agent_frames(
 
     valid = np.ones(len(images), bool)
     world_from_cam = np.tile(np.eye(4), (len(images), 1, 1))
+    estimator_from_cam = None
     cov_c: list[F64 | None] = [None] * len(images)
     if has_priors:
         track = _pose_track(ad)
@@ -534,6 +620,17 @@ def _agent_frames(
             warn(f"{s.log}: {s.pose_topic}: poses are in frame {track.frame_id!r}, taken as the site frame")
         valid, pos, rot, cov6 = track.sample(stamps + offset_ns, cfg.max_pose_gap_s, cfg.max_pose_hold_s)
         r = rot.as_matrix()
+        if cfg.smoother.enabled:
+            q_ns = stamps + offset_ns
+            sm, report["smoother"] = _smoothed(ad, track, q_ns, cfg, anchors or {}, blocker, warn)
+            if sm is not None:
+                estimator_from_cam = np.tile(np.eye(4), (len(images), 1, 1))
+                estimator_from_cam[:, :3, :3] = r @ cam_m[:3, :3]
+                estimator_from_cam[:, :3, 3] = pos + r @ cam_m[:3, 3]
+                use = sm.valid
+                pos = np.where(use[:, None], sm.position_m, pos)
+                r = np.where(use[:, None, None], sm.rotation.as_matrix(), r)
+                cov6 = sm.covariance if cov6 is None else np.where(use[:, None, None], sm.covariance, cov6)
         world_from_cam[:, :3, :3] = r @ cam_m[:3, :3]
         world_from_cam[:, :3, 3] = pos + r @ cam_m[:3, 3]
         if cov6 is not None:
@@ -595,6 +692,7 @@ def _agent_frames(
                 dist=dist,
                 world_from_cam_prior=world_from_cam[i],
                 position_cov_prior=cov_c[i],
+                world_from_cam_estimator=None if estimator_from_cam is None else estimator_from_cam[i],
             )
         )
         if truth_track is not None and tvalid[i]:

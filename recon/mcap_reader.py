@@ -59,9 +59,11 @@ __all__ = [
     "CalibrationMsg",
     "ChannelInfo",
     "ImageMsg",
+    "ImuMsg",
     "LogIndex",
     "McapLog",
     "PoseMsg",
+    "RangeMsg",
     "RawImageMsg",
     "ReadReport",
     "TransformMsg",
@@ -78,6 +80,8 @@ KIND_CALIBRATION = "calibration"
 KIND_POSE = "pose"
 KIND_TRANSFORM = "transform"
 KIND_PATH = "path"  # a planned path: a list of poses in one message
+KIND_IMU = "imu"  # gyro + specific force in the body frame
+KIND_RANGE = "range"  # one UWB two-way range to one anchor (the log contract's own JSON schema)
 
 _SCHEMA_KINDS: dict[str, str] = {
     "foxglove.CompressedImage": KIND_IMAGE,
@@ -96,6 +100,8 @@ _SCHEMA_KINDS: dict[str, str] = {
     "geometry_msgs/TransformStamped": KIND_TRANSFORM,
     "foxglove.PosesInFrame": KIND_PATH,
     "nav_msgs/Path": KIND_PATH,
+    "sensor_msgs/Imu": KIND_IMU,
+    "aerial_inspector.UwbRange": KIND_RANGE,
 }
 # Preference among pose sources of one agent: a covariance beats none, a pose message beats a transform.
 _POSE_RANK = {
@@ -263,6 +269,31 @@ class PathMsg:
 
 
 @dataclass(frozen=True)
+class ImuMsg:
+    """One IMU sample in the body frame `frame_id`: angular velocity (rad/s) and specific force (m/s²)."""
+
+    topic: str
+    log_ns: int
+    stamp_ns: int
+    frame_id: str
+    gyro_radps: F64
+    accel_mps2: F64
+
+
+@dataclass(frozen=True)
+class RangeMsg:
+    """One two-way range from the tag on `frame_id` to anchor `anchor_id` (positions in the site metadata)."""
+
+    topic: str
+    log_ns: int
+    stamp_ns: int
+    frame_id: str
+    anchor_id: int
+    range_m: float
+    sigma_m: float
+
+
+@dataclass(frozen=True)
 class BadMsg:
     """A message that did not decode; `kind` is what its channel should have carried."""
 
@@ -272,7 +303,9 @@ class BadMsg:
     reason: str
 
 
-LogMessage = ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | PathMsg | BadMsg
+LogMessage = (
+    ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | PathMsg | ImuMsg | RangeMsg | BadMsg
+)
 
 
 @dataclass
@@ -431,6 +464,16 @@ def _normalise(topic: str, schema: str, log_ns: int, msg: Any) -> list[LogMessag
         pos = np.array([_vec3(_g(ps, "position")) for ps in poses], dtype=float).reshape(-1, 3)
         quat = np.array([_quat(_g(ps, "orientation")) for ps in poses], dtype=float).reshape(-1, 4)
         return [PathMsg(topic, log_ns, t, _frame(msg), pos, quat)]
+    if schema == "sensor_msgs/Imu":
+        gyro, acc = _vec3(_g(msg, "angular_velocity")), _vec3(_g(msg, "linear_acceleration"))
+        return [ImuMsg(topic, log_ns, t, _frame(msg), gyro, acc)]
+    if schema == "aerial_inspector.UwbRange":
+        return [
+            RangeMsg(
+                topic, log_ns, t, str(_g(msg, "tag_frame_id", "")), int(_g(msg, "anchor_id")),
+                float(_g(msg, "range_m")), float(_g(msg, "sigma_m")),
+            )
+        ]  # fmt: skip
     if schema in ("foxglove.FrameTransforms", "tf2_msgs/TFMessage"):
         out: list[LogMessage] = []
         for tf in _g(msg, "transforms"):

@@ -3,9 +3,10 @@ simulated logs) the error of refined and UWB poses against ground truth; a termi
 plots (matplotlib, Agg) in the run directory.
 
 Units: positions metres (site frame), rotations degrees, times seconds on the mission clock; camera
-centres are those of `world_from_cam` (OpenCV camera). A frame's "UWB pose" is its prior (estimator pose
-at the image stamp composed with the body->camera extrinsic); its refined pose exists only when SfM
-registered it in a metric (site-frame) model.
+centres are those of `world_from_cam` (OpenCV camera). A frame's "UWB pose" is the logged estimator's pose
+at the image stamp composed with the body->camera extrinsic; its prior is that pose, or ingest's
+UWB-inertial smoothed pose where the log let ingest smooth (recon.smoother); its refined pose exists only
+when SfM registered it in a metric (site-frame) model. "refined − UWB" differences are against the prior.
 """
 
 from __future__ import annotations
@@ -116,15 +117,28 @@ def build_report(
         doc = layout.read_json(layout.truth_json)
         truth_poses = {k: np.asarray(v, dtype=float) for k, v in doc.get("world_from_cam", {}).items()}
         reg_ids = [f.frame_id for f in refined]
+        # "UWB" is the logged estimate the aircraft flew on; where ingest smoothed the trajectory, the prior
+        # SfM started from is scored on its own rows.
+        logged = [
+            f
+            if f.world_from_cam_estimator is None
+            else f.replace(world_from_cam_prior=f.world_from_cam_estimator)
+            for f in frames
+        ]
         truth = {
             "frames_with_truth": len(truth_poses),
             "refined": dataclasses.asdict(pose_errors(frames, truth_poses, "refined")),
             "uwb_same_frames": dataclasses.asdict(
-                pose_errors(frames, truth_poses, "prior", frame_ids=reg_ids)
+                pose_errors(logged, truth_poses, "prior", frame_ids=reg_ids)
             ),
-            "uwb_all_frames": dataclasses.asdict(pose_errors(frames, truth_poses, "prior")),
+            "uwb_all_frames": dataclasses.asdict(pose_errors(logged, truth_poses, "prior")),
             "defects": len(doc.get("defects", [])),
         }
+        if any(f.world_from_cam_estimator is not None for f in frames):
+            truth["smoothed_same_frames"] = dataclasses.asdict(
+                pose_errors(frames, truth_poses, "prior", frame_ids=reg_ids)
+            )
+            truth["smoothed_all_frames"] = dataclasses.asdict(pose_errors(frames, truth_poses, "prior"))
 
     timings = {s: r.get("seconds") for s, r in stage_reports.items() if s != "report"}
     report: dict[str, Any] = {
@@ -354,11 +368,13 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
             tt.add_column(col, justify="right" if col != "poses" else "left")
         for name, key in (
             ("refined", "refined"),
-            ("UWB, same frames", "uwb_same_frames"),
-            ("UWB, all", "uwb_all_frames"),
+            ("UWB (logged), same frames", "uwb_same_frames"),
+            ("UWB (logged), all", "uwb_all_frames"),
+            ("UWB-inertial smoothed, same frames", "smoothed_same_frames"),
+            ("UWB-inertial smoothed, all", "smoothed_all_frames"),
         ):
-            e = tr[key]
-            if not e["n"]:
+            e = tr.get(key)
+            if not e or not e["n"]:
                 continue
             tt.add_row(
                 name, str(e["n"]), _f(e["centre_rmse_m"], " m"), _f(e["centre_median_m"], " m"),

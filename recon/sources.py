@@ -40,6 +40,8 @@ class AgentSource:
     pose_schema: str | None
     truth_topic: str | None  # simulated logs only
     path_topic: str | None = None  # the planned path (PosesInFrame / nav_msgs/Path), for review
+    imu_topic: str | None = None  # sensor_msgs/Imu: with the ranges, for the UWB-inertial smoother
+    range_topic: str | None = None  # aerial_inspector.UwbRange
 
     def to_dict(self) -> dict[str, Any]:
         return {k: str(v) if isinstance(v, Path) else v for k, v in self.__dict__.items()}
@@ -141,6 +143,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
         calibs = index.of_kind(mr.KIND_CALIBRATION)
     calibs = [c for c in calibs if c.count > 0 and c.kind == mr.KIND_CALIBRATION]
     paths = [c for c in index.of_kind(mr.KIND_PATH) if c.count > 0 and not is_truth(c.topic)]
+    imus = [c for c in index.of_kind(mr.KIND_IMU) if c.count > 0 and not is_truth(c.topic)]
+    ranges = [c for c in index.of_kind(mr.KIND_RANGE) if c.count > 0 and not is_truth(c.topic)]
     truth_on = index.metadata.get(lc.METADATA_GROUND_TRUTH, {}).get("ground_truth") == "true"
     recorded = _recording_agents(index)
 
@@ -150,6 +154,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
         pose = _pick(img.topic, poses, single, lambda c: mr.pose_rank(c.schema_name))
         calib = _pick(img.topic, calibs, single, lambda c: 0)
         planned = _pick(img.topic, paths, single, lambda c: 0)
+        imu = _pick(img.topic, imus, single, lambda c: 0)
+        rng = _pick(img.topic, ranges, single, lambda c: 0)
         if ns and (not single or (pose and namespace(pose.topic) == ns) or ns in recorded):
             agent = ns
         elif len(recorded) == 1:
@@ -173,6 +179,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
                 pose_schema=pose.schema_name if pose else None,
                 truth_topic=truth,
                 path_topic=planned.topic if planned else None,
+                imu_topic=imu.topic if imu else None,
+                range_topic=rng.topic if rng else None,
             )
         )
     names = [s.agent for s in out]
