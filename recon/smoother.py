@@ -10,8 +10,9 @@ preintegration): states (pose `site_from_body`, velocity in the site frame, IMU 
 `knot_interval_s` and at every query time (the camera frames); an IMU factor between consecutive knots (bias
 random walk inside); one range factor per accepted UWB range, at the nearest knot with the knot's velocity
 carrying it to the range's own time, plus a constant per-anchor range bias with a prior (antenna-delay
-calibration error); a prior on the first knot from the logged estimate. Ranges are rejected three ways, all
-before or between solves (the NLOS ranges of a tower carry an extra path of decimetres to metres):
+calibration error); a prior on the first knot from the logged estimate, a weak one (1 m) on every other.
+Ranges are rejected three ways, all before or between solves (the NLOS ranges of a tower carry an extra path
+of decimetres to metres):
   1. the line from the tag to the anchor passes through the log's structure model (map-aided NLOS);
   2. the range is more than `range_gate_m` from the logged estimate's;
   3. after a first solve, the range is more than `regate_sigma` σ from that solution's.
@@ -24,6 +25,7 @@ covariances out in the log's convention (position, then rotation about the site 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -137,16 +139,17 @@ def _range_factor(keys: list[int], noise: Any, anchor: F64, dt_s: float, range_m
 
 
 def _solve(graph: Any, values: Any, max_iterations: int) -> tuple[Any, int]:
+    """Gauss-Newton; a step that does not lower the cost is halved, down to 1/16, else the solve stops."""
     err = graph.error(values)
     for it in range(1, max_iterations + 1):
         dx = graph.linearize(values).optimize()
-        step = 1.0
-        while True:
+        for step in (1.0, 0.5, 0.25, 0.125, 0.0625):
             cand = values.retract(dx if step == 1.0 else dx.scale(step))
             new = graph.error(cand)
-            if new <= err or step < 0.1:
+            if math.isfinite(new) and new <= err:
                 break
-            step *= 0.5
+        else:
+            return values, it
         rel = (err - new) / max(err, 1e-12)
         values, err = cand, new
         if rel < 1e-6:
@@ -172,8 +175,18 @@ def smooth_trajectory(
     inside = (q >= t0) & (q <= t1)
     if t1 - t0 < 2 * cfg.knot_interval_s * 1e9:
         return None
-    grid = np.arange(t0, t1, round(cfg.knot_interval_s * 1e9), dtype=np.int64)
-    knots_ns = np.unique(np.concatenate([grid, [t1], q[inside]]))
+    step_ns = round(cfg.knot_interval_s * 1e9)
+    grid = np.arange(t0, t1 + 1, step_ns, dtype=np.int64)
+    if t1 - grid[-1] > step_ns // 2:
+        grid = np.append(grid, t1)
+    # Grid knots closer than a quarter interval to a frame knot go: an IMU factor over a few milliseconds
+    # weighs ~1e4x the others and leaves the system nearly indeterminate (seen at landing on the sample).
+    special = np.unique(q[inside])
+    if special.size:
+        j = np.clip(np.searchsorted(special, grid), 0, special.size - 1)
+        near = np.minimum(np.abs(special[j] - grid), np.abs(special[np.maximum(j - 1, 0)] - grid))
+        grid = grid[near >= step_ns // 4]
+    knots_ns = np.unique(np.concatenate([grid, special]))
     ks = (knots_ns - t0) * 1e-9
     n = ks.size
 
@@ -196,6 +209,12 @@ def smooth_trajectory(
     prior_sig = np.concatenate([np.maximum(sig_r, 0.005), np.maximum(sig_p, 0.01)])
     graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), gtsam.noiseModel.Diagonal.Sigmas(prior_sig)))
     graph.add(gtsam.PriorFactorVector(V(0), v0[0], gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+    # Every knot: the logged pose, weakly (1 m, 1 rad). It leaves what the ranges and the IMU determine
+    # (centimetres) alone and keeps what they cannot (height near ground anchors at take-off and landing,
+    # a knot whose ranges were all rejected) from making the system indeterminate.
+    weak = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+    for k in range(1, n):
+        graph.add(gtsam.PriorFactorPose3(X(k), values.atPose3(X(k)), weak))
     bias_sig = np.array([cfg.accel_bias_sigma] * 3 + [cfg.gyro_bias_sigma] * 3)
     graph.add(gtsam.PriorFactorConstantBias(B(0), zero_bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)))
 
