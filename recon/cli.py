@@ -201,6 +201,9 @@ def info(
             used.setdefault(s.pose_topic, f"pose prior of {s.agent}")
         if s.truth_topic:
             used.setdefault(s.truth_topic, f"truth of {s.agent} (scoring)")
+        if s.imu_topic and s.range_topic:
+            used.setdefault(s.imu_topic, f"smoother of {s.agent}")
+            used.setdefault(s.range_topic, f"smoother of {s.agent}")
     for t in d.static_topics:
         used.setdefault(t, "body→camera extrinsics")
     table = Table(title="topics", title_justify="left")
@@ -216,13 +219,14 @@ def info(
         con.print(f"[yellow]warning:[/] {d.problem}")
         return
     agents = Table(title="what `recon run` would use", title_justify="left")
-    for col in ("agent", "images", "frames", "calibration", "pose prior", "truth"):
+    for col in ("agent", "images", "frames", "calibration", "pose prior", "smoother (IMU + UWB)", "truth"):
         agents.add_column(col)
     for s in d.sources:
+        smoother = f"{s.imu_topic} + {s.range_topic}" if s.imu_topic and s.range_topic else "none"
         agents.add_row(
             s.agent, s.image_topic, str(s.n_images), s.calibration_topic or "none: self-calibration",
             f"{s.pose_topic} ({s.pose_schema})" if s.pose_topic else "none: model not metric",
-            s.truth_topic or "",
+            smoother if s.pose_topic else "", s.truth_topic or "",
         )  # fmt: skip
     con.print(agents)
 
