@@ -200,7 +200,8 @@ def smooth_trajectory(
         values.insert(V(k), v0[k])
         values.insert(B(k), zero_bias)
     graph = gtsam.NonlinearFactorGraph()
-    # The first knot: the logged estimate, with its covariance taken into the body tangent (ω, v).
+    # The first knot: the logged estimate, σ from its covariance's diagonal (site axes, used on the body's:
+    # equal up to the yaw for a level vehicle on the pad, and loose enough that it does not matter).
     if cov0 is not None:
         sig_p = np.sqrt(np.clip(np.diag(cov0[0])[:3], 1e-6, None))
         sig_r = np.sqrt(np.clip(np.diag(cov0[0])[3:], 1e-8, None))
