@@ -280,7 +280,7 @@ def interleaved_tasks(layout: RunLayout, baseline: Path, num_views: int | None, 
     views, points = new_mod.read_views(layout.dense_workspace / "sparse")
     views = [v for v in views if v.name in registered]
     cfg = DenseConfig()
-    sel = select_neighbours(views, points, cfg.views)
+    sel = select_neighbours(views, points, cfg.views, cfg.roi_margin_m)
     by_name = {v.name: v for v in views}
     names = sorted(sel.neighbours)
     picked = [names[i] for i in np.linspace(0, len(names) - 1, min(k, len(names))).round().astype(int)]

@@ -372,7 +372,7 @@ def run_dense(
             f"{layout.model_dir}: {len(all_views) - len(views)} model image(s) not registered in the frames "
             "table; left out of the dense stage"
         )
-    sel = select_neighbours(list(views.values()), points, cfg.views)
+    sel = select_neighbours(list(views.values()), points, cfg.views, cfg.roi_margin_m)
     timings["views"] = time.perf_counter() - t0
     report["views"] = len(views)
     report["pairs"] = sel.pairs()

@@ -19,6 +19,18 @@ exp(-(θ - θ0)² / (2σ²)) with σ = σ_below under θ0 and σ_above over it. 
 A view that shares too few sparse points with every candidate falls back to the same angle gates at one
 scene point: its optical axis at the geometric mean of its depth range, which must project into the
 neighbour's image.
+
+Far-field neighbours (`far_neighbors`): the nearest-surface gate keeps every regular neighbour's
+baseline short, and depth error grows with depth² over the baseline — on the sample the textured base
+is seen only from the transit views ~19 m out, whose near end is the ground a few metres ahead, and
+their regular neighbours (1.4-2 m, 4-6° there) gave 7-12 cm median pair error on the foundation where
+5.6 m ones (16°) gave 3.6-4.6 cm (view agent2/000119, SGBM against the true surface). So each view
+may get extra neighbours scored on the shared sparse points around its far depth (a percentile of
+its own points' depths, only points inside the cameras' box grown by `dense.roi_margin_m`, which is
+all fusion keeps) around `far_best_triangulation_deg`, with the nearest-surface gate left out, when
+they triangulate those points `far_min_gain` times wider than the regular neighbours. Their matches
+on the near part are wrong or outside their disparity window; the pair combination (recon/depth.py,
+weighted by baseline²) and the consistency filter drop them.
 """
 
 from __future__ import annotations
@@ -63,6 +75,36 @@ class ViewSelectionConfig:
         doc="baseline at least this far from either optical axis: rectification turns each image plane "
         "parallel to the baseline, by 90° minus this at most",
     )
+    far_neighbors: int = spec(
+        1,
+        lo=0,
+        hi=8,
+        doc="extra long-baseline neighbours for the far part of the view (0: off): depth error grows with "
+        "depth² over the baseline, and the neighbours above, chosen for the nearest surface, are a short "
+        "baseline at the far one",
+    )
+    far_depth_percentile: float = spec(
+        50.0, lo=0.0, hi=100.0, doc="the view's far depth: this percentile of its sparse points' depths"
+    )
+    far_depth_ratio: float = spec(
+        1.5, lo=1.01, hi=10.0, doc="a far neighbour is scored on the shared points within this ratio of it"
+    )
+    far_best_triangulation_deg: float = spec(
+        15.0, lo=0.5, hi=45.0, doc="θ0 of the far score, at the far points"
+    )
+    far_sigma_deg: float = spec(
+        4.0, lo=0.1, hi=45.0, doc="width of the far score each side of its θ0 (wider fails in matching)"
+    )
+    far_max_triangulation_deg: float = spec(
+        25.0, lo=1.0, hi=90.0, doc="median angle at the far points at most (wider: block matching fails)"
+    )
+    far_min_gain: float = spec(
+        1.5,
+        lo=1.0,
+        hi=10.0,
+        doc="a far neighbour is added only when its angle at the far points is this many times the widest "
+        "regular neighbour's (else the regular ones already triangulate the far part)",
+    )
     min_shared_points: int = spec(8, lo=1, hi=10000, doc="fewer shared sparse points: geometric fallback")
     min_view_points: int = spec(5, lo=1, hi=10000, doc="sparse points a view must see for its depth range")
     depth_percentiles: tuple[float, ...] = spec(
@@ -77,6 +119,8 @@ class ViewSelectionConfig:
     def validate(self) -> None:
         if self.min_triangulation_deg >= self.max_triangulation_deg:
             raise ValueError("min_triangulation_deg must be below max_triangulation_deg")
+        if self.min_triangulation_deg >= self.far_max_triangulation_deg:
+            raise ValueError("min_triangulation_deg must be below far_max_triangulation_deg")
         lo_hi = self.depth_percentiles
         if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] < lo_hi[1] <= 100.0:
             raise ValueError("depth_percentiles must be (low, high) with 0 <= low < high <= 100")
@@ -179,9 +223,18 @@ def _covisibility(sets: Sequence[I64], num_points: int) -> NDArray[np.int64]:
     return np.asarray((a @ a.T).toarray(), dtype=np.int64)
 
 
-def _score(theta_deg: F64, cfg: ViewSelectionConfig) -> float:
-    sigma = np.where(theta_deg <= cfg.best_triangulation_deg, cfg.sigma_below_deg, cfg.sigma_above_deg)
-    return float(np.sum(np.exp(-((theta_deg - cfg.best_triangulation_deg) ** 2) / (2.0 * sigma**2))))
+def _score(
+    theta_deg: F64,
+    cfg: ViewSelectionConfig,
+    best_deg: float | None = None,
+    sigmas_deg: tuple[float, float] | None = None,
+) -> float:
+    """MVSNet's piecewise Gaussian summed over the angles, around `best_deg` with widths `sigmas_deg`
+    (below, above) (defaults: cfg's θ0 and widths)."""
+    best = cfg.best_triangulation_deg if best_deg is None else best_deg
+    below, above = (cfg.sigma_below_deg, cfg.sigma_above_deg) if sigmas_deg is None else sigmas_deg
+    sigma = np.where(theta_deg <= best, below, above)
+    return float(np.sum(np.exp(-((theta_deg - best) ** 2) / (2.0 * sigma**2))))
 
 
 def _gates(ref: View, others: Sequence[View], cfg: ViewSelectionConfig) -> NDArray[np.bool_]:
@@ -196,7 +249,9 @@ def _gates(ref: View, others: Sequence[View], cfg: ViewSelectionConfig) -> NDArr
     return ok
 
 
-def select_neighbours(views: Sequence[View], points_m: F64, cfg: ViewSelectionConfig) -> Selection:
+def select_neighbours(
+    views: Sequence[View], points_m: F64, cfg: ViewSelectionConfig, roi_margin_m: float = 0.0
+) -> Selection:
     """Neighbours and depth ranges for every view (see the module docstring)."""
     points_m = np.asarray(points_m, dtype=float).reshape(-1, 3)
     neighbours: dict[str, list[Neighbour]] = {}
@@ -204,6 +259,11 @@ def select_neighbours(views: Sequence[View], points_m: F64, cfg: ViewSelectionCo
     no_nbr, no_range, fallback = [], [], []
     sets = [np.unique(v.point_ids) for v in views]
     shared_counts = _covisibility(sets, len(points_m))
+    in_roi = np.ones(len(points_m), bool)
+    if roi_margin_m > 0 and views:
+        centres = np.array([v.centre_m for v in views])
+        lo, hi = centres.min(axis=0) - roi_margin_m, centres.max(axis=0) + roi_margin_m
+        in_roi = np.all((points_m >= lo) & (points_m <= hi), axis=1)
     for i, ref in enumerate(views):
         rng = depth_range(ref, points_m, cfg)
         if rng is None:
@@ -241,8 +301,71 @@ def select_neighbours(views: Sequence[View], points_m: F64, cfg: ViewSelectionCo
             no_nbr.append(ref.name)
             continue
         cands.sort(key=lambda n: (-n.score, n.name))
-        neighbours[ref.name] = cands[: cfg.num_neighbors]
+        chosen = cands[: cfg.num_neighbors]
+        if cfg.far_neighbors > 0:
+            chosen += _far(i, views, points_m, sets, shared_counts, gated, chosen, in_roi, cfg)
+        neighbours[ref.name] = chosen
     return Selection(neighbours, ranges, no_nbr, no_range, fallback)
+
+
+def _far(
+    i: int,
+    views: Sequence[View],
+    points_m: F64,
+    sets: Sequence[I64],
+    shared_counts: NDArray[np.int64],
+    gated: Sequence[int],
+    chosen: Sequence[Neighbour],
+    in_roi: NDArray[np.bool_],
+    cfg: ViewSelectionConfig,
+) -> list[Neighbour]:
+    """Long-baseline neighbours for the far part of view i: scored like the regular ones but only on
+    the shared sparse points near the view's far depth (so the neighbour sees them), around a wider θ0,
+    with the nearest-surface gate left out — the near part of such a pair mismatches or falls outside
+    its disparity window, and the pair combination and the consistency filter drop it there. Added
+    only where they triangulate the far points `far_min_gain` times wider than the regular
+    neighbours do. Far points are those inside `in_roi` (the cameras' box grown by the margin) only:
+    far terrain beyond it would be matched only for fusion to crop it."""
+    ref = views[i]
+    own = sets[i][in_roi[sets[i]]]
+    if own.size < cfg.min_view_points:
+        return []
+    z_own = ref.depths_m(points_m[own])
+    front = z_own > 0
+    if np.count_nonzero(front) < cfg.min_view_points:
+        return []
+    z_far = float(np.percentile(z_own[front], cfg.far_depth_percentile))
+    far_ids = own[front & (z_own >= z_far / cfg.far_depth_ratio) & (z_own <= z_far * cfg.far_depth_ratio)]
+    if far_ids.size < cfg.min_shared_points:
+        return []
+    by_name = {v.name: j for j, v in enumerate(views)}
+    taken = {n.name for n in chosen}
+
+    def far_angles(j: int) -> F64:
+        shared = np.intersect1d(far_ids, sets[j], assume_unique=True)
+        p = points_m[shared]
+        return _angle_deg(p - ref.centre_m, p - views[j].centre_m)
+
+    # The widest regular neighbour at the far points (a fallback neighbour: at its one scene point).
+    widest = 0.0
+    for n in chosen:
+        theta = far_angles(by_name[n.name])
+        widest = max(widest, float(np.median(theta)) if theta.size else n.triangulation_deg)
+    lowest = max(cfg.min_triangulation_deg, cfg.far_min_gain * widest)
+    cands = []
+    for j in gated:
+        if views[j].name in taken or shared_counts[i, j] < cfg.min_shared_points:
+            continue
+        theta = far_angles(j)
+        if theta.size < cfg.min_shared_points:
+            continue
+        med = float(np.median(theta))
+        if not lowest <= med <= cfg.far_max_triangulation_deg:
+            continue
+        score = _score(theta, cfg, cfg.far_best_triangulation_deg, (cfg.far_sigma_deg, cfg.far_sigma_deg))
+        cands.append(Neighbour(views[j].name, score, med, int(theta.size)))
+    cands.sort(key=lambda n: (-n.score, n.name))
+    return cands[: cfg.far_neighbors]
 
 
 def _fallback(

@@ -11,7 +11,9 @@ through OpenCV pixel (c, r), which is COLMAP's (c + 0.5, r + 0.5), as fusion exp
 
 Two passes, both per view and independent, hence run in a process pool by recon/dense.py:
 1. photometric (`photometric_task`): SGBM on each (reference, neighbour) pair → depth in the reference,
-   the pairs combined per pixel → `<name>.photometric.bin`;
+   the pairs combined per pixel (the mean of those that agree, each weighted by (f·baseline)², its
+   inverse depth variance), none where the reference is textureless (`min_texture_std`: SGBM's
+   smoothness term fills blank paint with guesses) → `<name>.photometric.bin`;
 2. geometric (`geometric_task`): each reference depth reprojected into the neighbours' photometric
    maps, kept where at least `min_consistent` agree within `geom_rel_tol`; normals from it →
    `<name>.geometric.bin` depth and normal maps (the ones `stereo_fusion` reads).
@@ -95,6 +97,19 @@ class DepthConfig:
     min_disparity_px: float = spec(0.5, lo=0.0, hi=100.0, doc="smaller disparities (far, noisy) dropped")
     pair_rel_tol: float = spec(0.02, lo=1e-4, hi=0.5, doc="pairs agree when within this of their median")
     min_pair_agree: int = spec(1, lo=1, hi=16, doc="agreeing pairs a pixel needs in the photometric map")
+    pair_weighting: Literal["equal", "baseline"] = spec(
+        "baseline",
+        doc="mean of the agreeing pairs weighted equally, or by (f x baseline)², their inverse depth "
+        "variance (a wide pair's depth is that much more precise)",
+    )
+    min_texture_std: float = spec(
+        2.0,
+        lo=0.0,
+        hi=64.0,
+        doc="no depth where the reference image's grey-level standard deviation over the matching block "
+        "is below this (0: off): block matching on blank paint returns the smoothness term's guess, "
+        "not a measurement. Sample (5x5 blocks): white tower median 1.2, foundation 4.7 (10 % under 2.3)",
+    )
     geom_rel_tol: float = spec(0.01, lo=1e-4, hi=0.5, doc="geometric filter: relative depth agreement")
     min_consistent: int = spec(1, lo=1, hi=16, doc="geometric filter: neighbour maps that must agree")
     normal_window_px: int = spec(5, lo=1, hi=31, doc="masked box average of the points before normals, px")
@@ -271,6 +286,7 @@ class PairStats:
     min_disparity: int
     capped: bool  # the depth range needed more disparities than allowed: the far end was cut
     seconds: float
+    focal_baseline_px_m: float = 0.0  # rectified f x baseline: depth = this / disparity (0: no pair)
 
 
 def pair_depth(
@@ -417,7 +433,9 @@ def pair_depth(
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.float32(f * baseline_m) / (d * ray_z)
     depth[~(d > 0) | ~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth.astype(np.float32, copy=False), PairStats(num, min_disp, capped, time.perf_counter() - t0)
+    return depth.astype(np.float32, copy=False), PairStats(
+        num, min_disp, capped, time.perf_counter() - t0, f * baseline_m
+    )
 
 
 def _footprint(H: F64, w: int, h: int) -> tuple[int, int, int, int]:
@@ -449,9 +467,21 @@ def _best_window(fb: float, point_depths_m: F64 | None, d_lo: float, d_hi: float
 # --------------------------------------------------------------------------- combining and filtering
 
 
-def combine_pairs(depths: Sequence[F32], rel_tol: float, min_agree: int) -> F32:
-    """Per pixel: the mean of the pair depths within `rel_tol` of their median, where at least
-    `min_agree` pairs do; 0 elsewhere."""
+def texture_std(image: NDArray[np.uint8], window_px: int) -> F32:
+    """(H, W) standard deviation of the grey levels over the window_px x window_px block around each
+    pixel (box filters of I and I²; borders replicated)."""
+    img = np.asarray(image, dtype=np.float32)
+    k = (window_px, window_px)
+    mean = cv2.boxFilter(img, -1, k, borderType=cv2.BORDER_REPLICATE)
+    mean_sq = cv2.boxFilter(img * img, -1, k, borderType=cv2.BORDER_REPLICATE)
+    return np.sqrt(np.maximum(mean_sq - mean * mean, 0.0)).astype(np.float32, copy=False)
+
+
+def combine_pairs(
+    depths: Sequence[F32], rel_tol: float, min_agree: int, weights: Sequence[float] | None = None
+) -> F32:
+    """Per pixel: the mean of the pair depths within `rel_tol` of their median, weighted by `weights`
+    (one per pair; None: equal), where at least `min_agree` pairs do; 0 elsewhere."""
     stack = [np.asarray(d, dtype=np.float32) for d in depths]
     k = len(stack)
     valid = [d > 0 for d in stack]
@@ -470,12 +500,20 @@ def combine_pairs(depths: Sequence[F32], rel_tol: float, min_agree: int) -> F32:
     med = np.where(n_valid > 0, np.float32(0.5) * (lo + hi), np.float32(0.0))
     tol = np.float32(rel_tol) * med
     total = np.zeros_like(med)
+    wsum = np.zeros_like(med)
     n = np.zeros(med.shape, np.int32)
-    for d, v in zip(stack, valid):
+    wts = [1.0] * k if weights is None else [float(x) for x in weights]
+    if len(wts) != k or not all(x > 0 and math.isfinite(x) for x in wts):
+        raise ValueError("combine_pairs: one positive finite weight per pair")
+    for d, v, wt in zip(stack, valid, wts):
         agree = v & (np.abs(d - med) <= tol)
-        total += np.where(agree, d, np.float32(0.0))
+        w_px = np.where(agree, np.float32(wt), np.float32(0.0))
+        total += w_px * d
+        wsum += w_px
         n += agree
-    out = np.where(n >= max(min_agree, 1), total / np.maximum(n, 1), np.float32(0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean = total / wsum
+    out = np.where(n >= max(min_agree, 1), mean, np.float32(0.0))
     return out.astype(np.float32, copy=False)
 
 
@@ -648,6 +686,7 @@ def photometric_task(task: PhotometricTask) -> TaskStats:
     grid = map_grid(task.K, task.width, task.height, cfg.scale)
     ref = load_scaled(task.image, grid, cfg.clahe_clip)
     depths, capped = [], 0
+    fbs: list[float] = []
     for _, path, K_n, world_from_n, w_n, h_n in task.neighbours:
         grid_n = map_grid(K_n, w_n, h_n, cfg.scale)
         nbr = load_scaled(path, grid_n, cfg.clahe_clip)
@@ -656,8 +695,16 @@ def photometric_task(task: PhotometricTask) -> TaskStats:
             ref, nbr, grid.image_K, grid_n.image_K, nbr_from_ref, task.depth_range_m, cfg, task.point_depths_m
         )
         depths.append(d)
+        fbs.append(st.focal_baseline_px_m if st.focal_baseline_px_m > 0 else 1.0)  # 0: no depth at all
         capped += st.capped
-    depth = combine_pairs(depths, cfg.pair_rel_tol, min(cfg.min_pair_agree, len(depths)))
+    weights = None
+    if cfg.pair_weighting == "baseline" and fbs:
+        # Inverse variance: a disparity error σ_d gives σ_z = z² σ_d / (f b) at a pixel of depth z, the
+        # same z for every pair, so each pair weighs (f b)² (relative: scaled by the largest).
+        weights = [(x / max(fbs)) ** 2 for x in fbs]
+    depth = combine_pairs(depths, cfg.pair_rel_tol, min(cfg.min_pair_agree, len(depths)), weights)
+    if cfg.min_texture_std > 0:
+        depth[texture_std(ref, cfg.block_size) < cfg.min_texture_std] = 0.0
     write_depth_map(task.out, depth)
     return TaskStats(
         task.name, False, time.perf_counter() - t0, float(np.mean(depth > 0)), len(depths), capped

@@ -62,6 +62,11 @@ def test_pair_depth_matches_truth(scene, nbr: int, max_median: float) -> None:
     )
     med, valid, bad = _rel_err(d, gt)
     assert not st.capped
+    # f x baseline of the rectified pair (the pair's weight in the combination): the baseline is the
+    # pose's, the rectified focal length between half the image's (else no pair) and the growth cap
+    # (measured: 0.89 left / right, 0.75 above).
+    baseline_m = float(np.linalg.norm(T[:3, 3]))
+    assert 0.5 <= st.focal_baseline_px_m / (K[0, 0] * baseline_m) <= DepthConfig().max_rectified_growth
     assert med < max_median  # left/right measured 0.45 %, above (transposed) 0.8 %
     assert valid > 0.45
     assert bad < 0.15
@@ -95,6 +100,65 @@ def test_combine_pairs_median_of_consistent() -> None:
     assert out[0, 0] == pytest.approx(10.0, abs=1e-4)
     assert out[0, 1] == pytest.approx(10.025, abs=1e-4)  # 20 rejected, the other two averaged
     assert out[0, 2] == 0.0 and out[0, 3] == 0.0  # none / only one
+
+
+def test_combine_pairs_weights_the_agreeing_pairs() -> None:
+    a = np.array([[10.0, 10.0, 10.0]], np.float32)
+    b = np.array([[10.1, 0.0, 30.0]], np.float32)
+    c = np.array([[10.1, 10.2, 0.0]], np.float32)
+    out = dm.combine_pairs([a, b, c], rel_tol=0.02, min_agree=1, weights=[8.0, 1.0, 1.0])
+    assert out[0, 0] == pytest.approx((8 * 10.0 + 10.1 + 10.1) / 10, abs=1e-4)
+    assert out[0, 1] == pytest.approx((8 * 10.0 + 10.2) / 9, abs=1e-4)
+    # Two valid (10, 30): their median 20 is within 2 % of neither, so nothing agrees.
+    assert out[0, 2] == 0.0
+    equal = dm.combine_pairs([a, b, c], rel_tol=0.02, min_agree=1)
+    assert equal[0, 0] == pytest.approx((10.0 + 10.1 + 10.1) / 3, abs=1e-4)
+    with pytest.raises(ValueError, match="weight"):
+        dm.combine_pairs([a, b], rel_tol=0.02, min_agree=1, weights=[1.0, 0.0])
+    with pytest.raises(ValueError, match="weight"):
+        dm.combine_pairs([a, b], rel_tol=0.02, min_agree=1, weights=[1.0])
+
+
+def test_texture_std_of_known_images() -> None:
+    flat = np.full((40, 50), 200, np.uint8)
+    assert np.all(dm.texture_std(flat, 5) < 1e-3)
+    rng = np.random.default_rng(2)
+    noise = np.clip(128 + rng.normal(0, 6.0, (200, 200)), 0, 255).astype(np.uint8)
+    assert np.median(dm.texture_std(noise, 9)) == pytest.approx(6.0, rel=0.1)
+    step = np.zeros((20, 20), np.uint8)
+    step[:, 10:] = 100
+    sd = dm.texture_std(step, 5)
+    assert sd[10, 2] < 1e-3 and sd[10, 17] < 1e-3  # flat away from the edge
+    assert sd[10, 10] == pytest.approx(np.std([0] * 10 + [100] * 15), rel=1e-3)  # 2 of 5 columns dark
+
+
+def test_blank_paint_gets_no_depth_with_the_texture_threshold(scene, tmp_path: Path) -> None:
+    sc, K, poses, grey = scene
+    ref = grey[2].copy()
+    ref[80:160, 120:200] = 180  # a patch of blank paint on the reference only
+    paths = []
+    for i, img in ((2, ref), (1, grey[1]), (3, grey[3])):
+        paths.append(tmp_path / f"{i}.png")
+        cv2.imwrite(str(paths[-1]), img)
+
+    def run(cfg: DepthConfig, out: str) -> np.ndarray:
+        task = dm.PhotometricTask(
+            "ref", paths[0], K, poses[2], W, H,
+            tuple((str(i), paths[k], K, poses[i], W, H) for k, i in ((1, 1), (2, 3))),
+            (3.0, 32.0), np.zeros(0), tmp_path / out, cfg,
+        )  # fmt: skip
+        dm.photometric_task(task)
+        return dm.read_depth_map(tmp_path / out)
+
+    plain = run(DepthConfig(min_texture_std=0.0), "plain.bin")
+    masked = run(DepthConfig(min_texture_std=2.0), "masked.bin")
+    inner = (slice(84, 156), slice(124, 196))  # the patch less half a block
+    assert np.mean(plain[inner] > 0) > 0.05  # SGBM fills some blank paint (measured 10 %) ...
+    assert np.all(masked[inner] == 0)  # ... the threshold leaves it empty
+    textured = plain > 0
+    textured[76:164, 116:204] = False
+    assert np.mean(masked[textured] > 0) > 0.9  # and keeps the textured rest
+    assert np.array_equal(masked[textured & (masked > 0)], plain[textured & (masked > 0)])
 
 
 def test_consistency_filter_rejects_injected_depths(scene) -> None:
