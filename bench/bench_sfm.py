@@ -11,7 +11,7 @@ On the same images, in the same run:
 - baseline (plain COLMAP): the same database and intrinsics, COLMAP's default SIFT (first_octave -1),
   exhaustive matching, incremental mapping without priors, then a robust similarity onto the prior
   positions (align_reconstruction_to_locations). It runs for `--baseline-scales` only (default N and
-  2N: at 4N its exhaustive matching alone is ~8 CPU-minutes here).
+  2N and 4N; at 4N it takes ~10 CPU-minutes here, ~25 minutes wall on 2 loaded cores).
 `--ours-incremental` also runs our pairing and priors with COLMAP's incremental mapper and default
 SIFT (the previous pipeline), to separate the effect of the SIFT settings and of the mapper.
 The tables give registered frames, verified pairs per frame, camera-centre error against the truth
@@ -29,7 +29,7 @@ quadratically.
 Part 2 — CLAHE. Close-up frames (with sensor noise) of a textured tower and of a white (3 % contrast)
 tower: COLMAP SIFT keypoints per frame and SfM registration on the originals and on the CLAHE copies.
 
-Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--scales 1,2,4] [--baseline-scales 1,2] [--sigma 0.3]
+Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--scales 1,2,4] [--baseline-scales 1,2,4] [--sigma 0.3]
      [--seed 0] [--workdir DIR] [--skip-clahe]
 Timings on shared machines vary up to 2x between runs: compare ratios within one run.
 """
@@ -56,7 +56,7 @@ from recon.frames import image_name  # noqa: E402
 from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm  # noqa: E402
 from tests.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
 
-STEPS = ("extract", "match", "mapping", "align/final BA", "total")
+STEPS = ("extract", "match", "mapping", "triangulate", "mapping BA", "align/final BA", "total")
 
 
 def _peak_rss_mib() -> float:
@@ -69,6 +69,9 @@ def _steps(res: SfmResult, key: str = "timings_s") -> dict[str, float]:
         "extract": t.get("extract", 0.0),
         "match": t.get("match", 0.0) + t.get("match_spatial", 0.0) + t.get("match_sequential", 0.0),
         "mapping": t.get("mapping", 0.0),
+        # inside "mapping", prior_poses mapper only
+        "triangulate": t.get("mapping_triangulate", 0.0),
+        "mapping BA": t.get("mapping_ba", 0.0),
         "align/final BA": t.get("align", 0.0) + t.get("final_ba", 0.0),
         "total": t["total"],
     }
@@ -150,6 +153,7 @@ def bench_sfm(
     print(
         f"{'N':>4} {'method':<9}{'registered':>11}{'models':>8}{'kp/frame':>9}{'pairs':>7}{'pairs/fr':>9}"
         f"{'points':>8}{'reproj px':>10}{'RMSE m':>9}{'median m':>9}{'max m':>8}"
+        f"{'rot med°':>9}{'rot max°':>9}"
     )
     for count, res, ids in rows:
         for name, r in res.items():
@@ -161,22 +165,23 @@ def bench_sfm(
                 f"{r.stats['keypoints'] / len(r.frames):>9.0f}{pairs:>7}{pairs / count:>9.1f}"
                 f"{r.stats['points']:>8}{r.stats['mean_reprojection_error_px']:>10.3f}"
                 f"{e.centre_rmse_m:>9.3f}{e.centre_median_m:>9.3f}{e.centre_max_m:>8.3f}"
+                f"{e.rotation_median_deg:>9.3f}{e.rotation_max_deg:>9.3f}"
             )
         p = pose_errors(res["ours"].frames, truth, "prior", frame_ids=ids)
         print(
             f"{count:>4} {'priors':<9}{'':>62}{p.centre_rmse_m:>9.3f}{p.centre_median_m:>9.3f}"
-            f"{p.centre_max_m:>8.3f}"
+            f"{p.centre_max_m:>8.3f}{p.rotation_median_deg:>9.3f}{p.rotation_max_deg:>9.3f}"
         )
     for key, label in (("timings_s", "wall time"), ("cpu_s", "CPU time, all threads")):
         print()
         print(f"{label} per sub-step, s")
-        print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>16}" for s in STEPS) + f"{'per frame':>11}")
+        print(f"{'N':>4} {'method':<9}" + "".join(f"{s:>15}" for s in STEPS) + f"{'per frame':>11}")
         for count, res, _ in rows:
             for name, r in res.items():
                 st = _steps(r, key)
                 print(
                     f"{count:>4} {name:<9}"
-                    + "".join(f"{st[s]:>16.2f}" for s in STEPS)
+                    + "".join(f"{st[s]:>15.2f}" for s in STEPS)
                     + f"{st['total'] / count:>11.3f}"
                 )
     print()
@@ -197,6 +202,24 @@ def bench_sfm(
                 f"{count:>4} {name:<9}{b['total'] / o['total']:>12.2f}{bw['total'] / ow['total']:>12.2f}"
                 f"{mm_b / mm_o:>15.2f}{b['extract'] / o['extract']:>13.2f}{b['match'] / o['match']:>11.2f}"
             )
+    print()
+    print("summary: baseline against ours, same frames, same run (s; registered; centre RMSE vs truth, m)")
+    print(
+        f"{'N':>4}{'base CPU':>10}{'base wall':>10}{'ours CPU':>10}{'ours wall':>10}{'ratio CPU':>10}"
+        f"{'ratio wall':>11}{'reg base':>9}{'reg ours':>9}{'RMSE base':>10}{'RMSE ours':>10}"
+    )
+    for count, res, _ in rows:
+        if "baseline" not in res:
+            continue
+        b, o = res["baseline"], res["ours"]
+        bc, bw = b.stats["cpu_s"]["total"], b.stats["timings_s"]["total"]
+        oc, ow = o.stats["cpu_s"]["total"], o.stats["timings_s"]["total"]
+        print(
+            f"{count:>4}{bc:>10.1f}{bw:>10.1f}{oc:>10.1f}{ow:>10.1f}{bc / oc:>10.2f}{bw / ow:>11.2f}"
+            f"{b.num_registered:>9}{o.num_registered:>9}"
+            f"{pose_errors(b.frames, truth, 'refined').centre_rmse_m:>10.3f}"
+            f"{pose_errors(o.frames, truth, 'refined').centre_rmse_m:>10.3f}"
+        )
     print()
     print("growth of the CPU time from the previous N (x; 2.0 = linear when N doubles)")
     print(f"{'N':>4} {'frames x':>9}" + "".join(f"{m:>10}" for m, _ in methods))
@@ -266,7 +289,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=40, help="frames per helix turn (N)")
     ap.add_argument("--scales", default="1,2,4", help="run k·N frames (k turns) for each k")
-    ap.add_argument("--baseline-scales", default="1,2", help="the k at which the baseline also runs")
+    ap.add_argument("--baseline-scales", default="1,2,4", help="the k at which the baseline also runs")
     ap.add_argument("--sigma", type=float, default=0.3, help="prior noise per axis, m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--features", type=int, default=2048, help="SIFT features per frame, both methods")

@@ -478,6 +478,7 @@ class SparseModel:
         prior_sigma_floor_m: float = 0.0,
         max_num_iterations: int = 100,
         function_tolerance: float = 1e-6,
+        inner_iterations: bool = False,
     ) -> dict[str, float | str]:
         """One more global bundle adjustment of all registered images with the database's position
         priors, run to convergence. The mapper's last adjustment leaves the model short of the
@@ -489,7 +490,15 @@ class SparseModel:
         priors' covariance eigenvalues to at least that σ (an over-confident estimator otherwise pins
         the cameras to its own correlated errors). `function_tolerance` 1e-6 is Ceres' own default:
         with COLMAP's 0 the robust BA ran into the iteration cap (measured on the sample: 101
-        iterations and 13.8 s CPU against 39 and 5.9 s, the same camera centres to 0.1 mm)."""
+        iterations and 13.8 s CPU against 39 and 5.9 s, the same camera centres to 0.1 mm).
+
+        `inner_iterations`: Ceres' inner iterations (after each Levenberg-Marquardt step, the points,
+        an independent set, are re-optimised one by one). From a near-converged start the robust BA
+        otherwise creeps: every step takes about half of the cost decrease it could (trust-region
+        ratio ~2) for tens of iterations, moving the points, not the cameras; with them it stops in a
+        few (measured on the bench helix, 80 frames: 35 -> 9 iterations, 4.3 -> 2.2 s CPU; centres
+        0.6 mm rms from the fully converged ones, against 0.001 mm without). From a far start (UWB
+        attitudes) they cost more than they save."""
         with pycolmap.Database.open(Path(db_path)) as db:
             priors = [_floored(p, prior_sigma_floor_m) for p in db.read_all_pose_priors()]
         opts = pycolmap.BundleAdjustmentOptions()
@@ -502,6 +511,7 @@ class SparseModel:
         opts.ceres.solver_options.num_threads = _threads(num_threads)
         opts.ceres.solver_options.max_num_iterations = int(max_num_iterations)
         opts.ceres.solver_options.function_tolerance = float(function_tolerance)
+        opts.ceres.solver_options.use_inner_iterations = bool(inner_iterations)
         config = pycolmap.BundleAdjustmentConfig()
         for image_id in self._rec.reg_image_ids():
             config.add_image(image_id)

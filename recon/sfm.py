@@ -21,6 +21,10 @@ alignment. With priors off the incremental mapper runs, the model is in an arbit
 scale; it can then be brought onto the priors by a robust similarity (the baseline's path) or left
 as it is and reported as not metric.
 
+The BA between the two triangulations stops early (`mapping_ba_function_tolerance`, 1e-3): it only
+has to bring the UWB attitudes within the strict ray tolerance, and the strict re-triangulation and
+the final BA start from there.
+
 A last prior-weighted global bundle adjustment (run to convergence) follows the mapper, with a robust
 (Cauchy, 1 px) loss on the reprojection errors: wrong matches that survived the 4 px filters
 otherwise pull weakly constrained cameras by decimetres (measured on the sample: refined centre RMSE
@@ -139,9 +143,23 @@ class SfmConfig:
         1e-6,
         lo=0.0,
         hi=0.1,
-        doc="relative cost change that ends those BAs (COLMAP: 0; Ceres: 1e-6). 1e-5 halves the "
+        doc="relative cost change that ends the final BA (COLMAP: 0; Ceres: 1e-6). 1e-5 halves the "
         "iterations with the same camera RMSE; on the sample, defect picks through the dense mesh were "
         "3.1-3.8 cm median in 4 fresh runs at 1e-5 against 2.6-3.0 cm in 2 at 1e-6 (runs vary)",
+    )
+    mapping_ba_function_tolerance: float = spec(
+        1e-3,
+        lo=0.0,
+        hi=0.1,
+        doc="prior_poses: the same for the BA between the loose and the strict triangulation, which only "
+        "has to bring the UWB attitudes within the strict ray tolerance; the final BA converges from there "
+        "(measured: 94 -> 11 iterations on the sample, the same final poses: centre RMSE 0.0439 m both)",
+    )
+    final_ba_inner_iterations: bool = spec(
+        True,
+        doc="final BA: Ceres inner iterations (points re-optimised after each step); without them the "
+        "robust BA creeps to the tolerance in ~35 small steps that move the points (measured: 35 -> 9-17 "
+        "iterations; centres 0.3-0.6 mm rms from those without, the same RMSE against the truth)",
     )
     align_without_priors: bool = spec(
         False, doc="with use_prior_position off: similarity-align the model to the priors afterwards"
@@ -301,7 +319,13 @@ def _agrees_with_prior(f: FrameRecord, world_from_cam: np.ndarray, cfg: SfmConfi
     return float(np.linalg.norm(np.asarray(world_from_cam)[:3, 3] - f.centre_prior_m)) <= gate
 
 
-def _prior_ba(model: colmap.SparseModel, db_path: Path, cfg: SfmConfig) -> dict[str, Any]:
+def _prior_ba(
+    model: colmap.SparseModel,
+    db_path: Path,
+    cfg: SfmConfig,
+    function_tolerance: float,
+    inner_iterations: bool = False,
+) -> dict[str, Any]:
     return model.refine_with_priors(
         db_path,
         cfg.robust_prior_loss,
@@ -310,7 +334,8 @@ def _prior_ba(model: colmap.SparseModel, db_path: Path, cfg: SfmConfig) -> dict[
         reprojection_loss=cfg.reprojection_loss,
         reprojection_loss_scale_px=cfg.reprojection_loss_scale_px,
         max_num_iterations=cfg.ba_max_num_iterations,
-        function_tolerance=cfg.ba_function_tolerance,
+        function_tolerance=function_tolerance,
+        inner_iterations=inner_iterations,
     )
 
 
@@ -322,6 +347,7 @@ def _map_from_prior_poses(
     work_dir: Path,
     cfg: SfmConfig,
     timings: dict[str, float],
+    cpu: dict[str, float],
 ) -> tuple[colmap.SparseModel, list[dict[str, Any]]]:
     """Mapping without incremental registration: every frame starts at its UWB pose, points are
     triangulated from the verified matches with a ray tolerance wide enough for the UWB attitude
@@ -341,19 +367,24 @@ def _map_from_prior_poses(
         num_threads=cfg.num_threads, seed=cfg.seed, min_num_matches=cfg.min_num_inliers
     )
     scratch = work_dir / ".triangulator"
-    t0 = time.perf_counter()
+    for key in ("mapping_triangulate", "mapping_ba"):
+        timings[key] = cpu[key] = 0.0
+
+    def lap(key: str, t0: tuple[float, float]) -> tuple[float, float]:
+        t1 = (time.perf_counter(), time.process_time())
+        timings[key] += t1[0] - t0[0]
+        cpu[key] += t1[1] - t0[1]
+        return t1
+
+    t = (time.perf_counter(), time.process_time())
     model.triangulate(db_path, image_dir, scratch, loose)
-    t1 = time.perf_counter()
-    timings["mapping_triangulate"] = t1 - t0
-    timings["mapping_ba"] = 0.0
+    t = lap("mapping_triangulate", t)
     ba_reports = []
     for _ in range(cfg.prior_pose_rounds):
-        ba_reports.append(_prior_ba(model, db_path, cfg))
-        t2 = time.perf_counter()
-        timings["mapping_ba"] += t2 - t1
+        ba_reports.append(_prior_ba(model, db_path, cfg, cfg.mapping_ba_function_tolerance))
+        t = lap("mapping_ba", t)
         model.triangulate(db_path, image_dir, scratch, strict)
-        t1 = time.perf_counter()
-        timings["mapping_triangulate"] += t1 - t2
+        t = lap("mapping_triangulate", t)
     return model, ba_reports
 
 
@@ -431,8 +462,9 @@ def run_sfm(
         mapping_ba: list[dict[str, Any]] = []
         if from_prior_poses:
             sub: dict[str, float] = {}
+            sub_cpu: dict[str, float] = {}
             prior_model, mapping_ba = _map_from_prior_poses(
-                frames, names, db_path, image_dir, work_dir, cfg, sub
+                frames, names, db_path, image_dir, work_dir, cfg, sub, sub_cpu
             )
             models = [prior_model]
         else:
@@ -454,7 +486,8 @@ def run_sfm(
             )
         t = lap("mapping", t)
         if from_prior_poses:
-            timings.update(sub)  # wall time of the mapping's parts (inside "mapping")
+            timings.update(sub)  # the mapping's parts (inside "mapping")
+            cpu.update(sub_cpu)
         georeg: Georegistration = "none"
         alignment: dict[str, Any] | None = None
         final_ba: dict[str, Any] | None = None
@@ -464,7 +497,9 @@ def run_sfm(
             if cfg.use_prior_position:
                 georeg = "pose_priors"
                 if cfg.final_prior_ba:
-                    final_ba = _prior_ba(model, db_path, cfg)
+                    final_ba = _prior_ba(
+                        model, db_path, cfg, cfg.ba_function_tolerance, cfg.final_ba_inner_iterations
+                    )
                     t = lap("final_ba", t)
                 if from_prior_poses:
                     weak = [n for n, k in model.observations_per_image().items() if k < cfg.min_observations]

@@ -97,6 +97,10 @@ def test_artifacts_and_stats(prior_run) -> None:
     stats = json.loads(res.stats_path.read_text())
     assert stats["registered"] == res.num_registered and stats["georegistration"] == "pose_priors"
     assert set(stats["timings_s"]) >= {"extract", "match_spatial", "match_sequential", "mapping", "total"}
+    # The mapping's parts, wall and CPU, lie inside the mapping step.
+    for key in ("timings_s", "cpu_s"):
+        parts = stats[key]["mapping_triangulate"] + stats[key]["mapping_ba"]
+        assert 0.0 < parts <= stats[key]["mapping"] + 1e-6
     assert stats["pairing"]["spatial_pairs"] > 0 and stats["pairing"]["verified_pairs"] > 0
     assert stats["refined_minus_prior"]["position_m"]["median"] > 0.1  # the priors were 0.3 m off
     # One intermediate prior BA per round, then the final one; both converge below the cap.
@@ -257,6 +261,10 @@ def test_sfm_config_ranges() -> None:
         from_dict({"prior_sigma_m": 0.0}, SfmConfig)
     with pytest.raises(ConfigError, match="reprojection_loss"):
         from_dict({"reprojection_loss": "tukey"}, SfmConfig)
+    with pytest.raises(ConfigError, match="mapping_ba_function_tolerance"):
+        from_dict({"mapping_ba_function_tolerance": 0.5}, SfmConfig)
+    # The BA between the triangulations stops early; the final one runs to the tighter tolerance.
+    assert SfmConfig().mapping_ba_function_tolerance > SfmConfig().ba_function_tolerance
 
 
 def test_frames_table_round_trip(tmp_path: Path, scene, prior_run) -> None:
