@@ -74,10 +74,11 @@ class SfmConfig:
         0.5, lo=0.001, hi=100.0, doc="camera-centre prior σ for frames without covariance"
     )
     prior_sigma_floor_m: float = spec(
-        0.02,
+        0.01,
         lo=0.0,
         hi=10.0,
-        doc="smallest prior σ accepted from the estimator (filters can be over-confident)",
+        doc="smallest prior σ accepted (filters can be over-confident). The smoother's marginals are ~1 cm: "
+        "on the sample a 1 cm floor gave refined 0.0188/0.0187 m RMSE against 0.0208/0.0214 m at 2 cm",
     )
     pairing: Literal["spatial", "exhaustive"] = spec("spatial", doc="spatial: pairs from the priors")
     spatial_max_distance_m: float | None = spec(
