@@ -177,6 +177,7 @@ class _AgentData:
     planned: mr.PathMsg | None = None  # the latest plan
     imu: list[mr.ImuMsg] = field(default_factory=list)
     ranges: list[mr.RangeMsg] = field(default_factory=list)
+    smoothed: PoseTrack | None = None  # the smoother's whole flight, when it ran
 
 
 def _resolve_agent_names(
@@ -286,7 +287,7 @@ def ingest(
     for a in agents:
         if a.source.agent not in {f.agent for f in frames}:
             continue
-        track = _pose_track(a) if has_priors else None
+        track = (a.smoothed or _pose_track(a)) if has_priors else None
         tracks.append(
             AgentTrajectory(
                 a.source.agent,
@@ -624,6 +625,7 @@ def _agent_frames(
             q_ns = stamps + offset_ns
             sm, report["smoother"] = _smoothed(ad, track, q_ns, cfg, anchors or {}, blocker, warn)
             if sm is not None:
+                ad.smoothed = sm.track
                 estimator_from_cam = np.tile(np.eye(4), (len(images), 1, 1))
                 estimator_from_cam[:, :3, :3] = r @ cam_m[:3, :3]
                 estimator_from_cam[:, :3, 3] = pos + r @ cam_m[:3, 3]

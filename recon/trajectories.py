@@ -1,4 +1,5 @@
-"""The flight paths a run keeps for review: per agent the planned path and the UWB-estimated body poses.
+"""The flight paths a run keeps for review: per agent the planned path and the estimated body poses (the
+UWB-inertial smoothed flight where ingest smoothed it, else the logged estimate).
 
 ingest writes them to `ingest/trajectories.json` (RunLayout.trajectories_json); the viewer draws them beside
 the refined camera centres of the frames table. Site frame, metres; quaternions x, y, z, w (body in site);

@@ -197,6 +197,14 @@ def test_ingest_smooths_the_priors_and_keeps_the_estimator_pose(tmp_path: Path, 
     e_est = _rmse(np.array([f.world_from_cam_estimator[:3, 3] for f in frames]) - c_true)
     # Camera centres: the 0.6 m lever arm carries the (unimproved, see above) attitude error too.
     assert e_prior < 0.75 * e_est  # measured: 0.056 against 0.088 m
+    # The viewer's path is the smoothed flight, not the logged estimate.
+    path = layout.read_json(layout.trajectories_json)["agents"]["agent1"]["estimated"]
+    t_path = np.asarray(path["t_s"])
+    inner = (t_path > 2.0) & (t_path < 38.0)
+    p_true = truth_at(t_path[inner])[0]
+    e_path = _rmse(np.asarray(path["position_m"])[inner] - p_true)
+    e_est_path = _rmse(flight["p_est"] - truth_at(flight["t_est"])[0])
+    assert e_path < 0.6 * e_est_path  # measured: 0.043 against 0.086
     # Off: the logged estimate is the prior again.
     off = ingest([log], RunLayout(tmp_path / "off"), IngestConfig(smoother=SmootherConfig(enabled=False)))
     assert all(f.world_from_cam_estimator is None for f in off.frames)
