@@ -17,10 +17,10 @@ of decimetres to metres):
   2. the range is more than `range_gate_m` from the logged estimate's;
   3. after a first solve, the range is more than `regate_sigma` σ from that solution's.
 Accepted ranges carry a Huber loss. Where the IMU is quiet and the logged height is near the take-off's, the
-vehicle rests on the pad: zero velocity and the take-off height (the ranges to ground anchors hold no height
-there, and the IMU alone carried the landing through the ground). The solve is Gauss-Newton on GTSAM's
-sparse elimination (a step-halving guard is ours: `gtsam.GaussNewtonOptimizer` runs ~100x slower with
-Python range factors).
+vehicle rests on the pad: zero velocity there (the ranges to ground anchors hold no height, and the IMU alone
+can carry a landing through the ground), optionally the take-off height too. The solve is Gauss-Newton on
+GTSAM's sparse elimination (a step-halving guard is ours: `gtsam.GaussNewtonOptimizer` runs ~100x slower
+with Python range factors).
 
 Frames: site frame (z up, m); body FLU; the IMU and the UWB tag at the body origin (log contract);
 covariances out in the log's convention (position, then rotation about the site axes).
@@ -78,7 +78,12 @@ class SmootherConfig:
     )
     zupt_sigma_mps: float = spec(0.02, lo=1e-4, hi=1.0, doc="σ of the zero velocity at rest")
     rest_height_sigma_m: float = spec(
-        0.1, lo=0.0, hi=10.0, doc="σ of 'at rest, the height is the take-off height' (0: off)"
+        0.0,
+        lo=0.0,
+        hi=10.0,
+        doc="σ of 'at rest, the height is the take-off height' (0: off; 0.1 fixed a landing 0.78 m below the "
+        "ground on one flight but moved the sample's low climb/descent views, the only ones that see the "
+        "textured base: mesh F@5 there 0.70 -> 0.63)",
     )
     min_ranges: int = spec(50, lo=1, hi=10**9, doc="fewer accepted ranges: keep the logged estimate")
 
