@@ -16,11 +16,8 @@ of decimetres to metres):
   1. the line from the tag to the anchor passes through the log's structure model (map-aided NLOS);
   2. the range is more than `range_gate_m` from the logged estimate's;
   3. after a first solve, the range is more than `regate_sigma` σ from that solution's.
-Accepted ranges carry a Huber loss. Where the IMU is quiet and the logged height is near the take-off's, the
-vehicle rests on the pad: zero velocity there (the ranges to ground anchors hold no height, and the IMU alone
-can carry a landing through the ground), optionally the take-off height too. The solve is Gauss-Newton on
-GTSAM's sparse elimination (a step-halving guard is ours: `gtsam.GaussNewtonOptimizer` runs ~100x slower
-with Python range factors).
+Accepted ranges carry a Huber loss. The solve is Gauss-Newton on GTSAM's sparse elimination (a step-halving
+guard is ours: `gtsam.GaussNewtonOptimizer` runs ~100x slower with Python range factors).
 
 Frames: site frame (z up, m); body FLU; the IMU and the UWB tag at the body origin (log contract);
 covariances out in the log's convention (position, then rotation about the site axes).
@@ -67,24 +64,6 @@ class SmootherConfig:
     regate_sigma: float = spec(3.5, lo=0.0, hi=100.0, doc="re-solve without ranges beyond this σ (0: off)")
     huber_k: float = spec(1.345, lo=0.1, hi=100.0, doc="Huber threshold of a range residual, in σ")
     max_iterations: int = spec(20, lo=1, hi=200)
-    rest_window_s: float = spec(1.0, lo=0.05, hi=60.0, doc="IMU quiet this long around a knot: at rest")
-    rest_gyro_radps: float = spec(0.05, lo=0.0, hi=5.0, doc="mean |ω| below this (0: no rest detection)")
-    rest_accel_mps2: float = spec(0.3, lo=0.0, hi=5.0, doc="| mean |f| − g | below this")
-    rest_height_tolerance_m: float = spec(
-        0.5,
-        lo=0.0,
-        hi=100.0,
-        doc="and the logged height within this of the start's (a quiet hover is not rest)",
-    )
-    zupt_sigma_mps: float = spec(0.02, lo=1e-4, hi=1.0, doc="σ of the zero velocity at rest")
-    rest_height_sigma_m: float = spec(
-        0.0,
-        lo=0.0,
-        hi=10.0,
-        doc="σ of 'at rest, the height is the take-off height' (0: off; 0.1 fixed a landing 0.78 m below the "
-        "ground on one flight but moved the sample's low climb/descent views, the only ones that see the "
-        "textured base: mesh F@5 there 0.70 -> 0.63)",
-    )
     min_ranges: int = spec(50, lo=1, hi=10**9, doc="fewer accepted ranges: keep the logged estimate")
 
 
@@ -158,43 +137,6 @@ def _range_factor(keys: list[int], noise: Any, anchor: F64, dt_s: float, range_m
         return np.array([dist + bias - range_m])
 
     return gtsam.CustomFactor(noise, keys, error)
-
-
-def _at_rest(
-    imu: ImuSeries, knots_ns: NDArray[np.int64], rise_m: F64, cfg: SmootherConfig
-) -> NDArray[np.bool_]:
-    """Knots where the vehicle rests: over `rest_window_s` around it the mean rate is small and the mean
-    specific force is g (running sums over the samples), and the logged height is near the start's."""
-    if cfg.rest_gyro_radps <= 0 or imu.t_ns.size < 2:
-        return np.zeros(knots_ns.size, bool)
-    cg = np.concatenate([[0.0], np.cumsum(np.linalg.norm(imu.gyro_radps, axis=1))])
-    ca = np.concatenate([[0.0], np.cumsum(np.linalg.norm(imu.accel_mps2, axis=1))])
-    half = round(cfg.rest_window_s * 0.5e9)
-    lo = np.searchsorted(imu.t_ns, knots_ns - half)
-    hi = np.searchsorted(imu.t_ns, knots_ns + half, side="right")
-    count = np.maximum(hi - lo, 1)
-    gyro = (cg[hi] - cg[lo]) / count
-    accel = (ca[hi] - ca[lo]) / count
-    quiet = (
-        (hi - lo >= 2)
-        & (gyro < cfg.rest_gyro_radps)
-        & (np.abs(accel - cfg.gravity_mps2) < cfg.rest_accel_mps2)
-    )
-    return quiet & (np.abs(rise_m) <= cfg.rest_height_tolerance_m)
-
-
-def _height_factor(key: int, noise: Any, height_m: float) -> Any:
-    """z of the pose = `height_m`; ∂z/∂v_body = R[2, :]."""
-
-    def error(this: Any, values: Any, jac: list[F64] | None) -> F64:
-        pose = values.atPose3(this.keys()[0])
-        if jac is not None:
-            j = np.zeros((1, 6))
-            j[0, 3:] = pose.rotation().matrix()[2]
-            jac[0] = j
-        return np.array([pose.translation()[2] - height_m])
-
-    return gtsam.CustomFactor(noise, [key], error)
 
 
 def _solve(graph: Any, values: Any, max_iterations: int) -> tuple[Any, int]:
@@ -278,18 +220,6 @@ def smooth_trajectory(
     bias_sig = np.array([cfg.accel_bias_sigma] * 3 + [cfg.gyro_bias_sigma] * 3)
     graph.add(gtsam.PriorFactorConstantBias(B(0), zero_bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sig)))
 
-    # At rest on the pad (before take-off, after landing) the ranges to anchors on the ground hold no height
-    # and the IMU alone lets it drift: zero velocity there, as the aircraft's own filter does.
-    rest = _at_rest(imu, knots_ns, p0[:, 2] - p0[0, 2], cfg)
-    zupt = gtsam.noiseModel.Isotropic.Sigma(3, cfg.zupt_sigma_mps)
-    pad = gtsam.noiseModel.Isotropic.Sigma(1, max(cfg.rest_height_sigma_m, 1e-6))
-    for k in np.nonzero(rest)[0]:
-        graph.add(gtsam.PriorFactorVector(V(int(k)), np.zeros(3), zupt))
-        if cfg.rest_height_sigma_m > 0:
-            # Landed back on the pad: without this the IMU carries the descent through the ground (the
-            # anchors' plane mirrors the height, so the ranges do not object).
-            graph.add(_height_factor(X(int(k)), pad, float(p0[0, 2])))
-
     # IMU: zero-order hold of each sample over its interval, split at the knots.
     params = _imu_params(cfg)
     ti = (imu.t_ns - t0) * 1e-9
@@ -326,7 +256,6 @@ def smooth_trajectory(
         "ranges": int(ranges.t_ns.size),
         "ranges_blocked_by_structure": int(blocked.sum()),
         "ranges_gated": int(gated.sum()),
-        "rest_knots": int(rest.sum()),
     }
     if int(keep.sum()) < cfg.min_ranges:
         report["skipped"] = f"{int(keep.sum())} ranges left (< {cfg.min_ranges})"
