@@ -50,6 +50,7 @@ from recon.smoother import (
     Blocker,
     ImuSeries,
     RangeSeries,
+    SmoothedPoses,
     SmootherConfig,
     smooth_trajectory,
     structure_blocker,
@@ -559,7 +560,7 @@ def _smoothed(
     anchors: dict[int, F64],
     blocker: Blocker | None,
     warn: Callable[[str], None],
-) -> tuple[Any, dict[str, Any]]:
+) -> tuple[SmoothedPoses | None, dict[str, Any]]:
     """The smoothed poses at `query_ns` (None when the log cannot carry the smoother) and its report."""
     s = ad.source
     if not (ad.imu and ad.ranges):
