@@ -12,18 +12,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from aerial_common import logcontract as lc
 from recon import mcap_reader as mr
 from recon.ingest import IngestConfig
 from recon.poses import PoseTrack
-from recon.smoother import ImuSeries, RangeSeries, SmootherConfig, smooth_trajectory, structure_blocker
+from recon.smoother import (
+    ImuSeries,
+    RangeSeries,
+    SmootherConfig,
+    smooth_trajectory,
+    structure_blocker_from_ply,
+)
 from recon.sources import plan_sources
 
 VARIANTS: list[tuple[str, dict]] = [
@@ -51,8 +55,7 @@ def main() -> None:
     rows = []
     with mr.McapLog(args.log) as log:
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
-        mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False, force="mesh")
-        blocker = structure_blocker(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        blocker = structure_blocker_from_ply(ply)
         for src in plan_sources(index, IngestConfig()):
             topics = [src.image_topic, src.pose_topic, src.truth_topic, src.imu_topic, src.range_topic]
             got: dict[str, list] = {t: [] for t in topics}
@@ -64,21 +67,8 @@ def main() -> None:
             _, p_true, _, _ = truth.sample(stamps, 1.0, 1.0)
             _, p_est, _, _ = est.sample(stamps, 1.0, 1.0)
             high = p_true[:, 2] > args.min_height_m
-            imu_msgs = list(
-                {m.stamp_ns: m for m in sorted(got[src.imu_topic], key=lambda m: m.stamp_ns)}.values()
-            )
-            imu = ImuSeries(
-                np.array([m.stamp_ns for m in imu_msgs], dtype=np.int64),
-                np.array([m.gyro_radps for m in imu_msgs]),
-                np.array([m.accel_mps2 for m in imu_msgs]),
-            )
-            rm = got[src.range_topic]
-            ranges = RangeSeries(
-                np.array([m.stamp_ns for m in rm], dtype=np.int64),
-                np.array([m.anchor_id for m in rm], dtype=np.int64),
-                np.array([m.range_m for m in rm]),
-                np.array([m.sigma_m for m in rm]),
-            )
+            imu = ImuSeries.from_messages(got[src.imu_topic])
+            ranges = RangeSeries.from_messages(got[src.range_topic])
             rows.append(
                 (
                     src.agent,

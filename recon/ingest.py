@@ -24,7 +24,6 @@ Frames: site frame (z up, m); camera OpenCV; K in the OpenCV pixel-centre conven
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import shutil
@@ -35,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 from numpy.typing import NDArray
 
 from aerial_common import logcontract as lc
@@ -53,7 +51,7 @@ from recon.smoother import (
     SmoothedPoses,
     SmootherConfig,
     smooth_trajectory,
-    structure_blocker,
+    structure_blocker_from_ply,
 )
 from recon.sources import AgentSource, plan_sources, static_topics, topic_list
 from recon.stored_images import StoredImage, store_image
@@ -542,8 +540,7 @@ def _pose_track(ad: _AgentData) -> PoseTrack | None:
 
 def _structure_blocker(ply: bytes, log: Path, warn: Callable[[str], None]) -> Blocker | None:
     try:
-        mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False, force="mesh")
-        return structure_blocker(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        return structure_blocker_from_ply(ply)
     except Exception as exc:  # a damaged attachment costs the map test, not the run
         warn(
             f"{log}: {lc.ATTACHMENT_STRUCTURE_PLY}: unreadable ({exc}); "
@@ -567,20 +564,7 @@ def _smoothed(
         return None, {"used": False, "reason": "no IMU and UWB range topics"}
     if not anchors:
         return None, {"used": False, "reason": "no anchor positions (site metadata)"}
-    imu = sorted(ad.imu, key=lambda m: m.stamp_ns)
-    t_imu, first = np.unique(np.array([m.stamp_ns for m in imu], dtype=np.int64), return_index=True)
-    imu_series = ImuSeries(
-        t_imu,
-        np.array([imu[i].gyro_radps for i in first]).reshape(-1, 3),
-        np.array([imu[i].accel_mps2 for i in first]).reshape(-1, 3),
-    )
-    rng = ad.ranges
-    ranges = RangeSeries(
-        np.array([m.stamp_ns for m in rng], dtype=np.int64),
-        np.array([m.anchor_id for m in rng], dtype=np.int64),
-        np.array([m.range_m for m in rng], dtype=float),
-        np.array([m.sigma_m for m in rng], dtype=float),
-    )
+    imu_series, ranges = ImuSeries.from_messages(ad.imu), RangeSeries.from_messages(ad.ranges)
     try:
         sm = smooth_trajectory(track, imu_series, ranges, anchors, query_ns, cfg.smoother, blocker)
     except RuntimeError as exc:  # GTSAM: an indeterminate system (e.g. ranges to too few anchors)

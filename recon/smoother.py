@@ -25,19 +25,22 @@ covariances out in the log's convention (position, then rotation about the site 
 
 from __future__ import annotations
 
+import io
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import gtsam
 import numpy as np
+import trimesh
 from gtsam.symbol_shorthand import A, B, V, X
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from aerial_common.config import spec
+from recon import mcap_reader as mr
 from recon.poses import PoseTrack
 
 F64 = NDArray[np.float64]
@@ -73,6 +76,17 @@ class ImuSeries:
     gyro_radps: F64  # (N, 3) body
     accel_mps2: F64  # (N, 3) specific force, body
 
+    @staticmethod
+    def from_messages(msgs: Sequence[mr.ImuMsg]) -> ImuSeries:
+        """Time-sorted; a repeated stamp keeps its first sample."""
+        msgs = sorted(msgs, key=lambda m: m.stamp_ns)
+        t, first = np.unique(np.array([m.stamp_ns for m in msgs], dtype=np.int64), return_index=True)
+        return ImuSeries(
+            t,
+            np.array([msgs[i].gyro_radps for i in first], dtype=float).reshape(-1, 3),
+            np.array([msgs[i].accel_mps2 for i in first], dtype=float).reshape(-1, 3),
+        )
+
 
 @dataclass(frozen=True)
 class RangeSeries:
@@ -80,6 +94,15 @@ class RangeSeries:
     anchor_id: NDArray[np.int64]
     range_m: F64
     sigma_m: F64
+
+    @staticmethod
+    def from_messages(msgs: Sequence[mr.RangeMsg]) -> RangeSeries:
+        return RangeSeries(
+            np.array([m.stamp_ns for m in msgs], dtype=np.int64),
+            np.array([m.anchor_id for m in msgs], dtype=np.int64),
+            np.array([m.range_m for m in msgs], dtype=float),
+            np.array([m.sigma_m for m in msgs], dtype=float),
+        )
 
 
 @dataclass(frozen=True)
@@ -340,6 +363,12 @@ def smooth_trajectory(
         estimate.child_frame_id,
     )
     return SmoothedPoses(inside, pos_q, Rotation.from_matrix(rot_q), cov_q, report, track)
+
+
+def structure_blocker_from_ply(ply: bytes) -> Blocker:
+    """`structure_blocker` of a PLY mesh (the log's structure attachment); trimesh's errors pass through."""
+    mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False, force="mesh")
+    return structure_blocker(np.asarray(mesh.vertices), np.asarray(mesh.faces))
 
 
 def structure_blocker(vertices_m: F64, faces: NDArray[np.int64], clearance_m: float = 0.05) -> Blocker:
