@@ -9,7 +9,10 @@ runs/sample made under runs/bench-dense; runs/sample itself is never written):
 2. the ceiling: the same fusion and mesh (recon.mesh.fuse / build_mesh with the same configs) fed with
    ground-truth depth and normal maps (recon.truth_depth) ray-cast from the TRUE poses into a workspace
    whose sparse model holds the true poses — the baseline measured in the same run;
-3. the scores of both (recon.evaluate, ETH3D / Tanks-and-Temples style, the same truth samples and
+3. with --decompose, the two halves of the gap between them: the same stage on the TRUE poses (SGBM
+   without pose error) and the ground-truth maps fused with the SfM poses (perfect depth, pose error
+   left in);
+4. the scores of all (recon.evaluate, ETH3D / Tanks-and-Temples style, the same truth samples and
    observed mask for all): F@2/5/10 cm, median accuracy and completeness, overall, pooled by texture
    class (textured base / mixed door band / white tower) and per height band.
 
@@ -24,7 +27,7 @@ photometric + geometric task), the peak memory and the products, with new / base
 of both products.
 
 Run: nice .venv/bin/python bench/bench_dense.py [RUN_DIR] [--json out.json] [--skip-dense]
-     [--skip-ceiling] [--fresh] [--baseline TREE [--views N] [--skip-eval]]
+     [--skip-ceiling] [--decompose] [--fresh] [--baseline TREE [--views N] [--skip-eval]]
 The script lowers its own priority (nice 10). Timings on the shared 2-core machines vary up to 2x between
 runs: read the dense / ceiling (or new / base) ratios, measured in the same run, and say "loaded".
 """
@@ -112,8 +115,8 @@ def prepare_run(run_dir: Path | None, fresh: bool) -> RunLayout:
             shutil.rmtree(run_dir)
         if not run_dir.exists():
             if not SAMPLE.is_dir():
-                sys.exit(f"{SAMPLE}: the sample run is missing (make sample-run)")
-            shutil.copytree(SAMPLE, run_dir, ignore=shutil.ignore_patterns("dense", "bench_ceiling"))
+                sys.exit(f"{SAMPLE}: the sample run is missing (make sample)")
+            shutil.copytree(SAMPLE, run_dir, ignore=shutil.ignore_patterns("dense", "bench_*"))
     if run_dir.resolve() == SAMPLE.resolve():
         sys.exit(f"{SAMPLE}: refusing to write into the shipped sample run; pass a copy")
     layout = RunLayout(run_dir)
@@ -157,17 +160,20 @@ def run_dense_stage(layout: RunLayout, num_views: int | None = None) -> dict[str
 
 # --------------------------------------------------------------------------- new code against a baseline
 
-_SCRATCH_OWN = {"dense", "logs", "review", "exports", "bench_ceiling", "bench_compare"}
+_SCRATCH_OWN = {
+    "dense", "logs", "review", "exports", "bench_ceiling", "bench_compare", "bench_true_poses",
+    "bench_truth_sfm_poses",
+}  # fmt: skip
 
 
-def scratch_run(layout: RunLayout, dest: Path) -> RunLayout:
+def scratch_run(layout: RunLayout, dest: Path, own: set[str] | None = None) -> RunLayout:
     """A run directory at `dest` sharing `layout`'s inputs by symlink, with its own empty dense/ and
-    logs/ (the source run is never written)."""
+    logs/ (the source run is never written); entries named in `own` are left for the caller to make."""
     if dest.exists():
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
     for entry in layout.root.iterdir():
-        if entry.name not in _SCRATCH_OWN:
+        if entry.name not in _SCRATCH_OWN | (own or set()):
             (dest / entry.name).symlink_to(entry.resolve())
     (dest / "logs").mkdir()
     return RunLayout(dest)
@@ -367,13 +373,33 @@ def print_interleaved(res: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------- the ceiling
 
 
-def run_ceiling(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
+def _fuse_and_mesh(ws: Path, out_dir: Path, t: dict[str, float]) -> dict[str, Any]:
+    """The dense stage's fusion and mesh (DenseConfig defaults) on a workspace whose geometric maps are
+    written; their timings go into `t`."""
     from recon.colmap import colmap_log
     from recon.dense import DenseConfig
     from recon.mesh import build_mesh, fuse
-    from recon.truth_depth import build_truth_workspace, write_truth_maps
 
     cfg = DenseConfig()
+    with colmap_log(out_dir / "colmap.log"):  # glog's per-image lines stay out of the table
+        fres = fuse(ws, out_dir / "fused.ply", cfg.fusion)
+    t["fusion"] = fres.seconds
+    mres = None
+    if fres.path is not None:
+        mres = build_mesh(fres.path, out_dir / "mesh.ply", out_dir / "mesh_web.glb", cfg.mesh)
+        t["mesh"] = mres.seconds
+    return {
+        "fused_points": fres.points,
+        "fused_ply": fres.path,
+        "mesh_ply": mres.mesh_path if mres else None,
+        "mesh_faces": mres.faces if mres else 0,
+        "mesh_warnings": mres.warnings if mres else [],
+    }
+
+
+def run_ceiling(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
+    from recon.truth_depth import build_truth_workspace, write_truth_maps
+
     frames = read_frames_json(layout.sfm_frames)
     ws = out_dir / "workspace"
     t: dict[str, float] = {}
@@ -384,25 +410,56 @@ def run_ceiling(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
         t0 = time.perf_counter()
         maps = write_truth_maps(layout, ws, frames)
         t["truth_maps"] = time.perf_counter() - t0
-        with colmap_log(out_dir / "colmap.log"):  # glog's per-image lines stay out of the table
-            fres = fuse(ws, out_dir / "fused.ply", cfg.fusion)
-        t["fusion"] = fres.seconds
-        mres = None
-        if fres.path is not None:
-            mres = build_mesh(fres.path, out_dir / "mesh.ply", out_dir / "mesh_web.glb", cfg.mesh)
-            t["mesh"] = mres.seconds
+        products = _fuse_and_mesh(ws, out_dir, t)
     return {
         "images": images,
         "maps": maps,
         "timings_s": t,
         "seconds_per_truth_map": t["truth_maps"] / max(maps, 1),
-        "fused_points": fres.points,
-        "fused_ply": fres.path,
-        "mesh_ply": mres.mesh_path if mres else None,
-        "mesh_faces": mres.faces if mres else 0,
-        "mesh_warnings": mres.warnings if mres else [],
+        **products,
         "peak_tree_rss_mib": mem.peak_bytes / 2**20,
     }
+
+
+# --------------------------------------------------------------------------- pose error against stereo error
+
+
+def run_stereo_true_poses(layout: RunLayout, dest: Path) -> dict[str, Any]:
+    """The dense stage (SGBM, DenseConfig defaults) on a scratch copy of the run whose SfM model holds the
+    TRUE poses and intrinsics (`truth_posed_model`): what the matcher reaches without pose error."""
+    from recon.truth_depth import truth_posed_model
+
+    rec, _ = truth_posed_model(layout, read_frames_json(layout.sfm_frames))
+    scratch = scratch_run(layout, dest, own={"sfm"})
+    scratch.sfm_dir.mkdir()
+    for entry in layout.sfm_dir.iterdir():
+        if entry.name != layout.model_dir.name:
+            (scratch.sfm_dir / entry.name).symlink_to(entry.resolve())
+    scratch.model_dir.mkdir()
+    rec.write(scratch.model_dir)
+    return {"layout": scratch, **run_dense_stage(scratch)}
+
+
+def run_truth_maps_sfm_poses(layout: RunLayout, out_dir: Path) -> dict[str, Any]:
+    """Ground-truth maps (ray-cast from the true poses) fused and meshed in the dense stage's own
+    workspace model, i.e. with the SfM poses: what perfect depth reaches with the pose error left in.
+    Needs the run's dense workspace (the dense stage run first)."""
+    from recon.truth_depth import write_truth_maps
+
+    src = layout.dense_workspace
+    if not (src / "sparse" / "images.bin").is_file():
+        raise SystemExit(f"{src}: no dense workspace (run the dense stage first, without --skip-dense)")
+    ws = out_dir / "workspace"
+    shutil.rmtree(ws, ignore_errors=True)
+    shutil.copytree(src / "sparse", ws / "sparse")
+    shutil.copytree(src / "images", ws / "images", copy_function=os.link)
+    (ws / "stereo" / "depth_maps").mkdir(parents=True)
+    (ws / "stereo" / "normal_maps").mkdir(parents=True)
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    maps = write_truth_maps(layout, ws, read_frames_json(layout.sfm_frames))
+    t["truth_maps"] = time.perf_counter() - t0
+    return {"maps": maps, "timings_s": t, **_fuse_and_mesh(ws, out_dir, t)}
 
 
 def evaluate_products(
@@ -478,6 +535,14 @@ def print_tables(result: dict[str, Any]) -> None:
                 f"    fusion time dense / ceiling: "
                 f"{d['report']['timings_s']['fusion'] / c['timings_s']['fusion']:.2f}"
             )
+    sg, ts = result.get("stereo_true_poses"), result.get("truth_maps_sfm_poses")
+    if sg:
+        print(f"  true poses   dense stage {sg['wall_s']:.1f} s ({sg['report'].get('views', 0)} views)")
+    if ts:
+        print(
+            f"  truth / SfM  truth maps {ts['timings_s']['truth_maps']:.1f} s ({ts['maps']} maps), fusion "
+            f"{ts['timings_s']['fusion']:.1f} s, mesh {_f(ts['timings_s'].get('mesh'), digits=1)} s"
+        )
     print_scores(result.get("evaluation", {}))
 
 
@@ -517,6 +582,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the results as JSON")
     ap.add_argument("--skip-dense", action="store_true", help="score the run's existing dense outputs")
     ap.add_argument("--skip-ceiling", action="store_true")
+    ap.add_argument(
+        "--decompose",
+        action="store_true",
+        help="also the stage on the true poses and the truth maps on the SfM poses (pose vs stereo error)",
+    )
     ap.add_argument("--fresh", action="store_true", help="recopy the sample run (default run dir only)")
     ap.add_argument("--baseline", type=Path, help="source tree to compare the dense stage against")
     ap.add_argument("--views", type=int, help="only the N registered views of lowest camera height")
@@ -558,6 +628,16 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_ceiling:
         products["ceiling fused"] = ("points", result["ceiling"]["fused_ply"])
         products["ceiling mesh"] = ("mesh", result["ceiling"]["mesh_ply"])
+    if args.decompose:
+        sgbm = run_stereo_true_poses(layout, layout.root / "bench_true_poses")
+        truth_sfm = run_truth_maps_sfm_poses(layout, layout.root / "bench_truth_sfm_poses")
+        sgbm_layout = sgbm.pop("layout")
+        result["stereo_true_poses"] = sgbm
+        result["truth_maps_sfm_poses"] = truth_sfm
+        products["true-pose fused"] = ("points", sgbm_layout.fused_ply)
+        products["true-pose mesh"] = ("mesh", sgbm_layout.mesh_ply)
+        products["truth/SfM fused"] = ("points", truth_sfm["fused_ply"])
+        products["truth/SfM mesh"] = ("mesh", truth_sfm["mesh_ply"])
     result["evaluation"] = evaluate_products(layout, products)
     print_tables(result)
     if args.json:

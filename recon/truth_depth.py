@@ -170,18 +170,15 @@ def write_truth_maps(layout: RunLayout, workspace: Path, frames: Sequence[FrameR
     return len(written)
 
 
-def build_truth_workspace(
-    layout: RunLayout, workspace: Path, frames: Sequence[FrameRecord], image_dir: Path | None = None
-) -> int:
-    """A dense workspace for the ceiling, built from the run's SfM model (`layout.model_dir`) with every
-    pose replaced by the TRUE one: images/ (from `image_dir`, default the run's original images;
-    undistorted with OpenCV when a frame has distortion) and sparse/ — the SfM model's cameras made
-    pinhole with the frames' own (true) intrinsics, its tracks kept (COLMAP's fusion picks each image's
-    neighbours from the 3-D points they share, so a model without points fuses nothing), the images
-    that are not registered `frames` with a true pose and calibration deregistered. Replaces `workspace`
-    as a whole (built beside it, renamed). Returns the number of images kept."""
-    workspace = Path(workspace)
-    image_dir = layout.images_dir if image_dir is None else Path(image_dir)
+def truth_posed_model(
+    layout: RunLayout, frames: Sequence[FrameRecord]
+) -> tuple[pycolmap.Reconstruction, dict[str, FrameRecord]]:
+    """The run's SfM model (`layout.model_dir`) with every pose replaced by the TRUE one and the cameras
+    made pinhole with the frames' own (true) intrinsics, its tracks kept (COLMAP's fusion picks each
+    image's neighbours from the 3-D points they share, and the dense stage its neighbour views), the
+    images that are not registered `frames` with a true pose and calibration deregistered. Returns the
+    model and its registered images' frames by image name. Raises InputFileError / UserError when the
+    truth or the model is missing or fewer than two images are left."""
     truth = _truth_poses(layout)
     if not (layout.model_dir / "images.bin").is_file():
         raise InputFileError(f"{layout.model_dir}: no SfM model (run the sfm stage first)")
@@ -200,11 +197,6 @@ def build_truth_workspace(
     for im in list(rec.images.values()):
         if im.has_pose and im.image_id not in keep_ids:
             rec.deregister_frame(im.frame_id)
-    tmp = workspace.with_name(f".{workspace.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "sparse").mkdir(parents=True)
-    (tmp / "stereo" / "depth_maps").mkdir(parents=True)
-    (tmp / "stereo" / "normal_maps").mkdir(parents=True)
     for im in kept:
         f = usable[im.name]
         spec = camera_from_opencv(np.asarray(f.K), np.zeros(4), f.width, f.height)
@@ -217,10 +209,29 @@ def build_truth_workspace(
         rec.frame(im.frame_id).set_cam_from_world(
             im.camera_id, pycolmap.Rigid3d(np.linalg.inv(truth[f.frame_id])[:3, :])
         )
-        src = image_dir / im.name
+    return rec, {im.name: usable[im.name] for im in kept}
+
+
+def build_truth_workspace(
+    layout: RunLayout, workspace: Path, frames: Sequence[FrameRecord], image_dir: Path | None = None
+) -> int:
+    """A dense workspace for the ceiling: sparse/ is `truth_posed_model` (the SfM model with the true
+    poses and intrinsics), images/ the run's images (`image_dir`, default the run's original images;
+    undistorted with OpenCV when a frame has distortion). Replaces `workspace` as a whole (built beside
+    it, renamed). Returns the number of images kept."""
+    workspace = Path(workspace)
+    image_dir = layout.images_dir if image_dir is None else Path(image_dir)
+    rec, kept = truth_posed_model(layout, frames)
+    tmp = workspace.with_name(f".{workspace.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "sparse").mkdir(parents=True)
+    (tmp / "stereo" / "depth_maps").mkdir(parents=True)
+    (tmp / "stereo" / "normal_maps").mkdir(parents=True)
+    for name, f in kept.items():
+        src = image_dir / name
         if not src.is_file():
             raise InputFileError(f"{src}: image of frame {f.frame_id} missing")
-        dst = tmp / "images" / im.name
+        dst = tmp / "images" / name
         dst.parent.mkdir(parents=True, exist_ok=True)
         if np.any(f.dist):
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
