@@ -61,7 +61,7 @@ from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir
 from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig, build_mesh, fuse
 
-WORKSPACE_VERSION = 1  # bump when the maps' meaning changes
+WORKSPACE_VERSION = 2  # bump when the maps' meaning or their filters change (2: hole rims kept)
 
 
 @dataclass(frozen=True)

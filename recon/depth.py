@@ -572,16 +572,43 @@ def _drop_small_components(depth: F32, max_jump: float, min_px: int) -> F32:
     `min_px` — isolated mismatches that survive the filters."""
     if min_px <= 1:
         return depth
-    valid = depth > 0
-    # Break the mask at depth jumps so a small floater touching a large surface is still separated.
     d = depth.astype(np.float32)
-    jump_x = np.zeros_like(valid)
-    jump_y = np.zeros_like(valid)
+    valid = d > 0
+    h, w = d.shape
+    # Steps between 4-neighbours that are both valid (a hole's edge is not one: counting it eroded every
+    # region by a pixel, 7 % of the correct depths on the textured control mission).
     with np.errstate(divide="ignore", invalid="ignore"):
-        jump_x[:, 1:] = np.abs(d[:, 1:] - d[:, :-1]) > max_jump * np.maximum(d[:, 1:], d[:, :-1])
-        jump_y[1:, :] = np.abs(d[1:, :] - d[:-1, :]) > max_jump * np.maximum(d[1:, :], d[:-1, :])
-    core = valid & ~jump_x & ~jump_y
+        step_x = (
+            valid[:, 1:]
+            & valid[:, :-1]
+            & (np.abs(d[:, 1:] - d[:, :-1]) > max_jump * np.maximum(d[:, 1:], d[:, :-1]))
+        )
+        step_y = (
+            valid[1:, :]
+            & valid[:-1, :]
+            & (np.abs(d[1:, :] - d[:-1, :]) > max_jump * np.maximum(d[1:, :], d[:-1, :]))
+        )
+    # Break the mask at the steps (the pixel right of / below each one leaves the core), so a small
+    # floater touching a large surface is still separated; label the core.
+    core = valid.copy()
+    core[:, 1:] &= ~step_x
+    core[1:, :] &= ~step_y
     n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=4)
+    # A pixel that left the core joins the region of a core 4-neighbour on its own side of the step
+    # (no step between them): the step's pixel belongs to one of the two surfaces, not to neither.
+    lab = np.where(core, labels, 0)
+    smooth_x = valid[:, 1:] & valid[:, :-1] & ~step_x  # pixel pairs (c, c + 1) on one surface
+    smooth_y = valid[1:, :] & valid[:-1, :] & ~step_y
+    fill = np.zeros((h, w), labels.dtype)
+    for dst, src, ok in (
+        ((slice(None), slice(1, None)), (slice(None), slice(None, -1)), smooth_x),  # from the left
+        ((slice(None), slice(None, -1)), (slice(None), slice(1, None)), smooth_x),  # from the right
+        ((slice(1, None), slice(None)), (slice(None, -1), slice(None)), smooth_y),  # from above
+        ((slice(None, -1), slice(None)), (slice(1, None), slice(None)), smooth_y),  # from below
+    ):
+        take = ok & (fill[dst] == 0) & (lab[src] > 0)
+        fill[dst] = np.where(take, lab[src], fill[dst])
+    labels = np.where(core, labels, np.where(valid, fill, 0))
     keep = np.zeros(n, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
     out = depth.copy()
@@ -593,8 +620,9 @@ def normals_from_depth(depth: F32, K: F64, window_px: int, max_jump: float) -> F
     """(H, W, 3) unit normals in the camera frame, facing the camera (n · X < 0): central differences of
     the back-projected points after a masked box average of the points (an average of coplanar points
     stays on the plane, so a plane keeps its exact normal, holes and borders included); zero where the
-    3x3 neighbourhood is not one surface (a missing neighbour or a relative depth step over
-    `max_jump`). K: map intrinsics (`MapGrid.map_K`). Works on x, y, z planes (float32)."""
+    3x3 neighbourhood is not one surface (a relative depth step over `max_jump` to a neighbour or to its
+    averaged point, or a neighbour with no averaged point; with `window_px` 1, any missing neighbour).
+    K: map intrinsics (`MapGrid.map_K`). Works on x, y, z planes (float32)."""
     d = np.asarray(depth, dtype=np.float32)
     h, w = d.shape
     n = np.zeros((h, w, 3), np.float32)
@@ -621,7 +649,14 @@ def normals_from_depth(depth: F32, K: F64, window_px: int, max_jump: float) -> F
     for sl in ((slice(1, -1), slice(2, None)), (slice(1, -1), slice(None, -2)),
                (slice(2, None), slice(1, -1)), (slice(None, -2), slice(1, -1))):  # fmt: skip
         zn = d[sl]
-        ok &= (zn > 0) & (np.abs(zn - zc) <= tol)
+        if window_px > 1:
+            # A missing neighbour is fine where its averaged point exists (the differences use those):
+            # requiring every neighbour eroded each hole's rim, 8 % of the correct depths on the
+            # textured control mission. A present neighbour across a depth step still breaks the surface.
+            zs = Ps[2][sl]
+            ok &= ((zn == 0) | (np.abs(zn - zc) <= tol)) & (zs > 0) & (np.abs(zs - zc) <= tol)
+        else:
+            ok &= (zn > 0) & (np.abs(zn - zc) <= tol)
     norm = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
     ok &= norm > 0
     # Unit length, zero where not one surface, and flipped to face the camera (n · X < 0).

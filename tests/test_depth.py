@@ -220,15 +220,47 @@ def test_normals_of_a_plane_face_the_camera() -> None:
     rays = dm.pixel_rays(grid.map_K, 160, 120)
     # Plane n·X = -5 (5 m from the camera, facing it): depth = -5 / (n·ray).
     depth = (-5.0 / (rays @ n_true)).astype(np.float32)
-    depth[:, :20] = 0.0  # a hole: no normals at its border
+    depth[:, :20] = 0.0  # a hole: none inside, and its rim keeps the plane's normal
+    depth[60, 80] = 0.0  # a one-pixel hole: its four neighbours keep theirs
     n = dm.normals_from_depth(depth, grid.map_K, window_px=5, max_jump=0.03)
     ok = np.any(n != 0, axis=-1)
     assert ok.mean() > 0.8
-    assert not ok[:, :21].any()
+    assert not ok[:, :20].any()
+    assert ok[1:-1, 20].all()
+    assert ok[59, 80] and ok[61, 80] and ok[60, 79] and ok[60, 81] and not ok[60, 80]
+    # Without the box average the differences need every neighbour: the rim is dropped.
+    n1 = dm.normals_from_depth(depth, grid.map_K, window_px=1, max_jump=0.03)
+    assert not np.any(n1[:, 20] != 0)
     cos = n[ok] @ n_true
     assert np.min(cos) > np.cos(np.radians(0.5))
     P = rays * depth[..., None]
     assert np.all(np.sum(n[ok] * P[ok], axis=-1) < 0)  # towards the camera
+
+
+def test_normals_break_at_a_depth_step() -> None:
+    K = pinhole_K(160, 120)
+    grid = dm.map_grid(K, 160, 120, 1.0)
+    rays = dm.pixel_rays(grid.map_K, 160, 120)
+    depth = (5.0 / rays[..., 2]).astype(np.float32)  # the plane z = 5 m ...
+    depth[:, 80:] *= 1.2  # ... and, from column 80, z = 6 m: two surfaces
+    n = dm.normals_from_depth(depth, grid.map_K, window_px=5, max_jump=0.03)
+    ok = np.any(n != 0, axis=-1)
+    assert not ok[:, 79:81].any()  # no normal bridges the step
+    np.testing.assert_allclose(n[ok], np.broadcast_to([0.0, 0.0, -1.0], n[ok].shape), atol=1e-4)
+
+
+def test_small_components_go_and_hole_rims_stay() -> None:
+    rng = np.random.default_rng(5)
+    depth = np.full((60, 80), 5.0, np.float32) + rng.normal(0.0, 0.005, (60, 80)).astype(np.float32)
+    depth[:, 30:34] = 0.0  # a hole splitting the map into two large regions
+    depth[10:13, 50:53] = 9.0  # a 9-pixel floater on the right region, separated by its depth step
+    out = dm._drop_small_components(depth, max_jump=0.03, min_px=30)
+    assert np.all(out[10:13, 50:53] == 0.0)  # the floater is gone ...
+    rest = np.ones(depth.shape, bool)
+    rest[10:13, 50:53] = False
+    rest[:, 30:34] = False
+    # ... and every other pixel stays: the hole's rims, and the surface pixels across the floater's step
+    np.testing.assert_array_equal(out[rest], depth[rest])
 
 
 def test_map_grid_follows_fusion_convention() -> None:
