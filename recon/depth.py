@@ -13,7 +13,8 @@ Two passes, both per view and independent, hence run in a process pool by recon/
 1. photometric (`photometric_task`): SGBM on each (reference, neighbour) pair → depth in the reference,
    the pairs combined per pixel (the mean of those that agree, each weighted by (f·baseline)², its
    inverse depth variance), none where the reference is textureless (`min_texture_std`: SGBM's
-   smoothness term fills blank paint with guesses) → `<name>.photometric.bin`;
+   smoothness term fills blank paint with guesses) or where the matched blocks do not correlate
+   (`min_match_ncc`, the match's own confidence) → `<name>.photometric.bin`;
 2. geometric (`geometric_task`): each reference depth reprojected into the neighbours' photometric
    maps, kept where at least `min_consistent` agree within `geom_rel_tol`; normals from it →
    `<name>.geometric.bin` depth and normal maps (the ones `stereo_fusion` reads).
@@ -102,13 +103,23 @@ class DepthConfig:
         doc="mean of the agreeing pairs weighted equally, or by (f x baseline)², their inverse depth "
         "variance (a wide pair's depth is that much more precise)",
     )
+    min_match_ncc: float = spec(
+        0.3,
+        lo=-1.0,
+        hi=1.0,
+        doc="no depth where the reference block and its matched neighbour block correlate less than "
+        "this (zero-mean NCC over the matching block at SGBM's disparity; -1: off): on blank paint the "
+        "blocks share only sensor noise. With min_texture_std 1.0 against 2.0 alone, same sparse models: "
+        "textured control mesh F@5 0.793 -> 0.830, sample defect picks 1.8 -> 1.5 cm median",
+    )
     min_texture_std: float = spec(
-        2.0,
+        1.0,
         lo=0.0,
         hi=64.0,
         doc="no depth where the reference image's grey-level standard deviation over the matching block "
         "is below this (0: off): block matching on blank paint returns the smoothness term's guess, "
-        "not a measurement. Sample (5x5 blocks): white tower median 1.2, foundation 4.7 (10 % under 2.3)",
+        "not a measurement. Sample (5x5 blocks): white tower median 1.2, foundation 4.7; 2.0 alone "
+        "dropped 22 % of the correct depths on the textured control mission (min_match_ncc does the rest)",
     )
     geom_rel_tol: float = spec(0.01, lo=1e-4, hi=0.5, doc="geometric filter: relative depth agreement")
     min_consistent: int = spec(1, lo=1, hi=16, doc="geometric filter: neighbour maps that must agree")
@@ -415,6 +426,8 @@ def pair_depth(
     rr, kk = np.nonzero(ok)
     nc = kk + padw - np.round(raw[rr, kk]).astype(np.intp)
     ok[rr, kk] = mR[rr, nc]
+    if cfg.min_match_ncc > -1.0:
+        ok &= match_ncc(L[:, padw:], Rn, raw, padw, block) >= cfg.min_match_ncc
     disp = np.where(ok, raw + np.float32(min_disp), np.float32(0.0))
     disp[disp < cfg.min_disparity_px] = 0.0
 
@@ -436,6 +449,37 @@ def pair_depth(
     return depth.astype(np.float32, copy=False), PairStats(
         num, min_disp, capped, time.perf_counter() - t0, f * baseline_m
     )
+
+
+def match_ncc(
+    left: NDArray[np.uint8], right: NDArray[np.uint8], disp: F32, offset: int, window_px: int
+) -> F32:
+    """(H, W) zero-mean normalised cross-correlation over window_px x window_px between `left` and
+    `right` sampled at each pixel's own match (column c + offset - disp, linear): how much of the
+    windows' contrast the match explains. -1 where the disparity is invalid (< 0) or a window is flat.
+
+    A confidence measure of the match, independent of the matcher: on blank paint the two windows
+    share only their sensor noise and SGBM's disparity is its smoothness term's guess (NCC near 0);
+    faint real texture still correlates (the measurement SGBM made)."""
+    h, w = disp.shape
+    cols = np.arange(w, dtype=np.float32)[None, :] + np.float32(offset) - disp
+    rows = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    valid = disp >= 0
+    map_x = np.where(valid, cols, np.float32(-10.0)).astype(np.float32)
+    S = cv2.remap(right.astype(np.float32), map_x, np.ascontiguousarray(rows), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+    Lf = left.astype(np.float32)
+    k = (window_px, window_px)
+    box = functools.partial(cv2.boxFilter, ddepth=-1, ksize=k, borderType=cv2.BORDER_REFLECT)
+    ml, ms = box(Lf), box(S)
+    vl = box(Lf * Lf) - ml * ml
+    vs = box(S * S) - ms * ms
+    cov = box(Lf * S) - ml * ms
+    den = vl * vs
+    out = np.full((h, w), -1.0, np.float32)
+    good = valid & (den > 1e-6)
+    out[good] = cov[good] / np.sqrt(den[good])
+    return out
 
 
 def _footprint(H: F64, w: int, h: int) -> tuple[int, int, int, int]:

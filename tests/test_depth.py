@@ -150,8 +150,8 @@ def test_blank_paint_gets_no_depth_with_the_texture_threshold(scene, tmp_path: P
         dm.photometric_task(task)
         return dm.read_depth_map(tmp_path / out)
 
-    plain = run(DepthConfig(min_texture_std=0.0), "plain.bin")
-    masked = run(DepthConfig(min_texture_std=2.0), "masked.bin")
+    plain = run(DepthConfig(min_texture_std=0.0, min_match_ncc=-1.0), "plain.bin")
+    masked = run(DepthConfig(min_texture_std=2.0, min_match_ncc=-1.0), "masked.bin")
     inner = (slice(84, 156), slice(124, 196))  # the patch less half a block
     assert np.mean(plain[inner] > 0) > 0.05  # SGBM fills some blank paint (measured 10 %) ...
     assert np.all(masked[inner] == 0)  # ... the threshold leaves it empty
@@ -159,6 +159,61 @@ def test_blank_paint_gets_no_depth_with_the_texture_threshold(scene, tmp_path: P
     textured[76:164, 116:204] = False
     assert np.mean(masked[textured] > 0) > 0.9  # and keeps the textured rest
     assert np.array_equal(masked[textured & (masked > 0)], plain[textured & (masked > 0)])
+
+
+def test_match_ncc_separates_texture_from_noise() -> None:
+    rng = np.random.default_rng(4)
+    left = np.clip(128 + rng.normal(0, 20, (60, 90)), 0, 255).astype(np.uint8)
+    right = np.roll(left, -3, axis=1)  # left column c is right column c - 3
+    disp = np.full(left.shape, 3.0, np.float32)
+    disp[:, :5] = -1.0  # invalid
+    ncc = dm.match_ncc(left, right, disp, 0, 5)
+    inner = (slice(3, -3), slice(8, -8))
+    assert np.all(ncc[inner] > 0.999)
+    assert np.all(ncc[:, :5] == -1.0)
+    wrong = dm.match_ncc(left, right, disp + 2.0, 0, 5)  # two pixels off: random texture decorrelates
+    assert np.median(np.abs(wrong[inner])) < 0.2
+    # Blank paint: the same grey level plus independent sensor noise in each image.
+    paint = lambda: np.clip(200 + rng.normal(0, 1.2, (60, 90)), 0, 255).astype(np.uint8)  # noqa: E731
+    noise = dm.match_ncc(paint(), paint(), np.full((60, 90), 3.0, np.float32), 0, 5)
+    assert np.mean(noise[inner] >= 0.3) < 0.1
+    # Faint texture (std 2) above the same noise still correlates at its match.
+    faint = 200 + rng.normal(0, 2.0, (60, 90))
+    a = np.clip(faint + rng.normal(0, 1.2, faint.shape), 0, 255).astype(np.uint8)
+    b = np.clip(np.roll(faint, -3, axis=1) + rng.normal(0, 1.2, faint.shape), 0, 255).astype(np.uint8)
+    assert np.mean(dm.match_ncc(a, b, disp, 0, 5)[inner] >= 0.3) > 0.8
+
+
+def test_blank_noisy_paint_gets_no_depth_with_the_match_ncc(scene, tmp_path: Path) -> None:
+    sc, K, poses, grey = scene
+    rng = np.random.default_rng(6)
+    imgs = {}
+    for i in (1, 2, 3):
+        img = grey[i].astype(np.float64)
+        if i == 2:
+            img[80:160, 120:200] = 180.0  # blank paint on the reference only ...
+        imgs[i] = np.clip(img + rng.normal(0, 1.2, img.shape), 0, 255).astype(np.uint8)  # ... and noise
+    paths = {}
+    for i, img in imgs.items():
+        paths[i] = tmp_path / f"{i}.png"
+        cv2.imwrite(str(paths[i]), img)
+
+    def run(cfg: DepthConfig, out: str) -> np.ndarray:
+        task = dm.PhotometricTask(
+            "ref", paths[2], K, poses[2], W, H, tuple((str(i), paths[i], K, poses[i], W, H) for i in (1, 3)),
+            (3.0, 32.0), np.zeros(0), tmp_path / out, cfg,
+        )  # fmt: skip
+        dm.photometric_task(task)
+        return dm.read_depth_map(tmp_path / out)
+
+    plain = run(DepthConfig(min_texture_std=0.0, min_match_ncc=-1.0), "plain.bin")
+    ncc = run(DepthConfig(min_texture_std=0.0, min_match_ncc=0.3), "ncc.bin")
+    inner = (slice(84, 156), slice(124, 196))
+    assert np.mean(plain[inner] > 0) > 0.02  # SGBM matches the noise on the paint (measured 4.5 %) ...
+    assert np.mean(ncc[inner] > 0) < 0.01  # ... the correlation of the match rejects it
+    textured = plain > 0
+    textured[76:164, 116:204] = False
+    assert np.mean(ncc[textured] > 0) > 0.85  # and keeps the textured rest
 
 
 def test_consistency_filter_rejects_injected_depths(scene) -> None:
