@@ -7,8 +7,9 @@ viewer calls — and the picked point is compared with the true defect position.
 - registered frames (SfM-refined pose) on the run's reconstruction (dense mesh, else dense / sparse points,
   with the approximate structure model behind it);
 - the same clicks on the exact structure used as if it were the mesh: the floor set by the pose error alone;
-- every frame treated as unregistered: its UWB pose into the approximate structure model (the fallback), raw
-  and drift-corrected from the neighbouring registered frames (leave-one-out, so no frame corrects itself).
+- every frame treated as unregistered: its UWB pose into the run's surface as the viewer picks it (the dense
+  mesh, in its holes the approximate structure model), raw and drift-corrected from the neighbouring
+  registered frames (leave-one-out, so no frame corrects itself).
 
     .venv/bin/python bench/bench_localisation.py runs/sample     # a run of a simulated log, dense stage done
 """
@@ -107,8 +108,8 @@ def main() -> None:
     print(_row(f"  of which on the {recon_kind} (confidence 'surface')", e_run[on_run]))
     print(_row("  of which in a hole → structure (confidence 'approximate')", e_run[~on_run]))
     print(_row("refined pose → exact structure as the mesh (pose error only)", e_exact))
-    print(_row("UWB pose → approximate structure (fallback, raw)", e_raw))
-    print(_row("UWB pose drift-corrected → approximate structure", np.asarray(corrected)))
+    print(_row("UWB pose → run's surface (the unregistered fallback, raw)", e_raw))
+    print(_row("UWB pose drift-corrected → run's surface", np.asarray(corrected)))
     print("\ntargets (issue 6): ≤ 5 cm median on the reconstructed surface, ≤ 25 cm with the fallback")
 
 
