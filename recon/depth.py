@@ -618,41 +618,31 @@ def _drop_small_components(depth: F32, max_jump: float, min_px: int) -> F32:
         return depth
     d = depth.astype(np.float32)
     valid = d > 0
-    h, w = d.shape
-    # Steps between 4-neighbours that are both valid (a hole's edge is not one: counting it eroded every
-    # region by a pixel, 7 % of the correct depths on the textured control mission).
+    # 4-neighbour pairs of valid pixels on one surface (`same_*`) or across a depth step (`step_*`); a
+    # hole's edge is neither (counting it as a step eroded every region by a pixel, 7 % of the correct
+    # depths on the textured control mission).
+    pair_x, pair_y = valid[:, 1:] & valid[:, :-1], valid[1:, :] & valid[:-1, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        step_x = (
-            valid[:, 1:]
-            & valid[:, :-1]
-            & (np.abs(d[:, 1:] - d[:, :-1]) > max_jump * np.maximum(d[:, 1:], d[:, :-1]))
-        )
-        step_y = (
-            valid[1:, :]
-            & valid[:-1, :]
-            & (np.abs(d[1:, :] - d[:-1, :]) > max_jump * np.maximum(d[1:, :], d[:-1, :]))
-        )
+        same_x = pair_x & (np.abs(d[:, 1:] - d[:, :-1]) <= max_jump * np.maximum(d[:, 1:], d[:, :-1]))
+        same_y = pair_y & (np.abs(d[1:, :] - d[:-1, :]) <= max_jump * np.maximum(d[1:, :], d[:-1, :]))
     # Break the mask at the steps (the pixel right of / below each one leaves the core), so a small
-    # floater touching a large surface is still separated; label the core.
+    # floater touching a large surface is still separated; label the core (label 0 off it).
     core = valid.copy()
-    core[:, 1:] &= ~step_x
-    core[1:, :] &= ~step_y
+    core[:, 1:] &= ~(pair_x & ~same_x)
+    core[1:, :] &= ~(pair_y & ~same_y)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(core.astype(np.uint8), connectivity=4)
-    # A pixel that left the core joins the region of a core 4-neighbour on its own side of the step
-    # (no step between them): the step's pixel belongs to one of the two surfaces, not to neither.
-    lab = np.where(core, labels, 0)
-    smooth_x = valid[:, 1:] & valid[:, :-1] & ~step_x  # pixel pairs (c, c + 1) on one surface
-    smooth_y = valid[1:, :] & valid[:-1, :] & ~step_y
-    fill = np.zeros((h, w), labels.dtype)
+    # A pixel that left the core joins the region of a core 4-neighbour on its own side of the step:
+    # the step's pixel belongs to one of the two surfaces, not to neither.
+    fill = np.zeros_like(labels)
     for dst, src, ok in (
-        ((slice(None), slice(1, None)), (slice(None), slice(None, -1)), smooth_x),  # from the left
-        ((slice(None), slice(None, -1)), (slice(None), slice(1, None)), smooth_x),  # from the right
-        ((slice(1, None), slice(None)), (slice(None, -1), slice(None)), smooth_y),  # from above
-        ((slice(None, -1), slice(None)), (slice(1, None), slice(None)), smooth_y),  # from below
+        ((slice(None), slice(1, None)), (slice(None), slice(None, -1)), same_x),  # from the left
+        ((slice(None), slice(None, -1)), (slice(None), slice(1, None)), same_x),  # from the right
+        ((slice(1, None), slice(None)), (slice(None, -1), slice(None)), same_y),  # from above
+        ((slice(None, -1), slice(None)), (slice(1, None), slice(None)), same_y),  # from below
     ):
-        take = ok & (fill[dst] == 0) & (lab[src] > 0)
-        fill[dst] = np.where(take, lab[src], fill[dst])
-    labels = np.where(core, labels, np.where(valid, fill, 0))
+        take = ok & (fill[dst] == 0) & (labels[src] > 0)
+        fill[dst] = np.where(take, labels[src], fill[dst])
+    labels = np.where(core, labels, fill)  # fill is 0 off the valid pixels (`same_*` needs both valid)
     keep = np.zeros(n, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_px
     out = depth.copy()
