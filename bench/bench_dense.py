@@ -429,7 +429,10 @@ def run_stereo_true_poses(layout: RunLayout, dest: Path) -> dict[str, Any]:
     TRUE poses and intrinsics (`truth_posed_model`): what the matcher reaches without pose error."""
     from recon.truth_depth import truth_posed_model
 
-    rec, _ = truth_posed_model(layout, read_frames_json(layout.sfm_frames))
+    rec, kept = truth_posed_model(layout, read_frames_json(layout.sfm_frames))
+    if any(np.any(f.dist) for f in kept.values()):
+        # The model's cameras are made pinhole; the stage would then match the distorted images as such.
+        raise SystemExit(f"{layout.root}: --decompose needs undistorted frames (the log has lens distortion)")
     scratch = scratch_run(layout, dest, own={"sfm"})
     scratch.sfm_dir.mkdir()
     for entry in layout.sfm_dir.iterdir():
