@@ -15,3 +15,10 @@ class ConfigError(UserError, ValueError):
 
 class InputFileError(UserError):
     """An input file that is missing, unreadable, of the wrong kind or lacking required content."""
+
+
+class OutOfSpaceError(UserError):
+    """The disk filled up while writing: the message names the stage, the path and the free space. What
+    was finished is kept; a rerun after freeing space resumes."""
+
+    exit_code = 4

@@ -1,8 +1,10 @@
 """`recon` command line: a thin shell over recon.pipeline (run) and recon.ingest (info).
 
 Only this module turns errors into messages and exit codes (aerial_common.cli.user_errors: `error: <file>:
-<problem>` on stderr, exit 2 for user errors); runs that complete with warnings print `warning: ...` lines
-and exit 0. Progress bars and warnings go to stderr, the summary to stdout.
+<problem>` on stderr, exit 2 for user errors, 4 for a full disk); runs that complete with warnings print
+`warning: ...` lines. `recon run` ends its summary with one verdict line per stage and exits 0 when every
+stage is ok or degraded, 3 when a stage failed (after writing everything it could).
+Progress bars and warnings go to stderr, the summary to stdout.
 """
 
 from __future__ import annotations
@@ -10,7 +12,6 @@ from __future__ import annotations
 import io
 import os
 import sys
-from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -23,6 +24,9 @@ from rich.table import Table
 
 from aerial_common import logcontract as lc
 from aerial_common.cli import user_errors
+from recon.verdicts import VERDICT_MARKS, Verdict
+
+EXIT_STAGE_FAILED = 3  # the run completed, but a stage's verdict is `failed`
 
 app = typer.Typer(
     add_completion=False,
@@ -63,8 +67,6 @@ class _Bars:
         self._console = console
         self._bar: RichProgressBar | None = None
         self._task: Any = None
-        self._stage = ""
-        self._t0 = 0.0
 
     def begin(self, stage: str, description: str, total: int | None) -> None:
         self._bar = RichProgressBar(
@@ -78,8 +80,6 @@ class _Bars:
         )
         self._bar.start()
         self._task = self._bar.add_task(description, total=total, stage=stage)
-        self._stage = stage
-        self._t0 = datetime.now(UTC).timestamp()
 
     def advance(self, n: int = 1) -> None:
         if self._bar is not None:
@@ -89,8 +89,12 @@ class _Bars:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
-            dt = datetime.now(UTC).timestamp() - self._t0
-            self._console.print(f"[green]✓[/] {self._stage} ({dt:.1f} s)")
+
+    def finish(self, stage: str, verdict: Verdict, seconds: float) -> None:
+        # Only now are the stage's outputs and report in place; the mark says the verdict's level.
+        mark, colour = VERDICT_MARKS[verdict.level]
+        note = "" if verdict.level == "ok" else f" {verdict.level}"
+        self._console.print(f"[{colour}]{mark}[/] {stage} ({seconds:.1f} s){note}")
 
 
 def _overrides(
@@ -152,7 +156,10 @@ def run(
         err.print(f"resumed {out}: {', '.join(skipped)} already done")
     for w in result.warnings:
         err.print(f"[yellow]warning:[/] {w}", markup=True, soft_wrap=True)
-    _stdout_console().print(summary_renderable(result.report, out))
+    _stdout_console().print(summary_renderable(result.report, out, result.verdicts))
+    if result.failed:
+        err.print(f"[red]error:[/] {out}: stage(s) failed: {', '.join(result.failed)} (outputs kept)")
+        raise typer.Exit(EXIT_STAGE_FAILED)
 
 
 @app.command()

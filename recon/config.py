@@ -20,6 +20,7 @@ from recon.ingest import IngestConfig
 from recon.keyframes import KeyframeConfig
 from recon.report import ReportConfig
 from recon.sfm import SfmConfig
+from recon.verdicts import ChecksConfig
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,7 @@ class ReconConfig:
     sfm: SfmConfig = spec(default_factory=SfmConfig, doc="recon.sfm: COLMAP with pose priors")
     dense: DenseConfig = spec(default_factory=DenseConfig, doc="recon.dense: depth maps, fusion, mesh")
     report: ReportConfig = spec(default_factory=ReportConfig, doc="recon.report: summary and plots")
+    checks: ChecksConfig = spec(default_factory=ChecksConfig, doc="recon.verdicts: each stage's verdict")
 
 
 def load_recon_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ReconConfig:

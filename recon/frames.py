@@ -9,6 +9,11 @@ Conventions (see aerial_common/frames.py):
 - `dist` is OpenCV's (k1, k2, p1, p2[, k3]).
 - Quaternions in the tables are xyzw (scipy / pycolmap order), named `q*_xyzw` columns.
 - `position_cov_prior` is the 3x3 covariance of the camera centre prior in m² (site frame).
+- A frame without a prior (a log without poses) has `has_prior` False; its `world_from_cam_prior` is an
+  identity placeholder that the tables do not write (JSON null, empty CSV cells).
+- `sfm_camera_model` / `sfm_camera_params` are the SfM model's camera of a registered frame in COLMAP's
+  convention (model name and parameters as in cameras.txt): the calibration the refined pose goes with,
+  self-calibrated or refined ones included.
 """
 
 from __future__ import annotations
@@ -75,6 +80,9 @@ class FrameRecord:
     world_from_cam_refined: F64 | None = None  # 4x4 site frame, set only when status == "registered"
     # 4x4: the logged estimator's pose, kept when the prior is ingest's smoothed trajectory instead
     world_from_cam_estimator: F64 | None = None
+    has_prior: bool = True  # False: no pose was logged; world_from_cam_prior is a placeholder
+    sfm_camera_model: str | None = None  # registered frames: the model's camera (COLMAP model name) ...
+    sfm_camera_params: F64 | None = None  # ... and its parameters (COLMAP convention, cameras.txt order)
 
     def __post_init__(self) -> None:
         if not self.frame_id or self.frame_id != self.frame_id.strip():
@@ -108,6 +116,14 @@ class FrameRecord:
             _mat(self.world_from_cam_estimator, (4, 4), f"{self.frame_id}: estimator pose"),
         )
         object.__setattr__(self, "t_s", float(self.t_s))
+        if self.sfm_camera_params is not None:
+            params = np.array(self.sfm_camera_params, dtype=float).ravel()
+            if not np.all(np.isfinite(params)):
+                raise ValueError(f"{self.frame_id}: SfM camera parameters must be finite")
+            params.setflags(write=False)
+            object.__setattr__(self, "sfm_camera_params", params)
+        if (self.sfm_camera_model is None) != (self.sfm_camera_params is None):
+            raise ValueError(f"{self.frame_id}: SfM camera model and parameters go together")
 
     def replace(self, **changes: Any) -> FrameRecord:
         return dataclasses.replace(self, **changes)
@@ -222,16 +238,19 @@ def frame_to_dict(frame: FrameRecord) -> dict[str, Any]:
         "K": _list(frame.K),
         "dist": _list(frame.dist),
         "status": frame.status,
-        "world_from_cam_prior": _list(frame.world_from_cam_prior),
+        "world_from_cam_prior": _list(frame.world_from_cam_prior) if frame.has_prior else None,
         "position_cov_prior": _list(frame.position_cov_prior),
         "world_from_cam_refined": _list(frame.world_from_cam_refined),
         "world_from_cam_estimator": _list(frame.world_from_cam_estimator),
+        "sfm_camera_model": frame.sfm_camera_model,
+        "sfm_camera_params": _list(frame.sfm_camera_params),
     }
     return d
 
 
 def frame_from_dict(d: dict[str, Any]) -> FrameRecord:
     try:
+        prior = d["world_from_cam_prior"]
         return FrameRecord(
             frame_id=str(d["frame_id"]),
             agent=str(d["agent"]),
@@ -241,11 +260,14 @@ def frame_from_dict(d: dict[str, Any]) -> FrameRecord:
             height=int(d["height"]),
             K=d.get("K"),
             dist=d.get("dist", [0.0, 0.0, 0.0, 0.0]),
-            world_from_cam_prior=d["world_from_cam_prior"],
+            world_from_cam_prior=np.eye(4) if prior is None else prior,
             position_cov_prior=d.get("position_cov_prior"),
             status=d.get("status", "pending"),
             world_from_cam_refined=d.get("world_from_cam_refined"),
             world_from_cam_estimator=d.get("world_from_cam_estimator"),
+            has_prior=prior is not None,
+            sfm_camera_model=d.get("sfm_camera_model"),
+            sfm_camera_params=d.get("sfm_camera_params"),
         )
     except KeyError as exc:
         raise ValueError(f"frame record {d.get('frame_id', '?')!r} lacks the field {exc.args[0]!r}") from None
@@ -293,7 +315,11 @@ CSV_COLUMNS: tuple[str, ...] = (
     *(f"prior_cov_{a}{b}" for a, b in ("xx", "xy", "xz", "yy", "yz", "zz")),
     *(f"refined_{c}" for c in _POSE_COLS),
     *(f"estimator_{c}" for c in _POSE_COLS),
+    "sfm_camera_model",
+    "sfm_camera_params",
 )
+# Columns added after the first version of the table: optional when reading.
+_OPTIONAL_PREFIXES = ("estimator_", "sfm_camera_")
 _COV_IDX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
@@ -324,7 +350,7 @@ def frame_to_row(frame: FrameRecord) -> dict[str, str]:
     if frame.dist.size == 4:
         row["k3"] = ""
     poses = (
-        ("prior", frame.world_from_cam_prior),
+        ("prior", frame.world_from_cam_prior if frame.has_prior else None),
         ("refined", frame.world_from_cam_refined),
         ("estimator", frame.world_from_cam_estimator),
     )
@@ -337,7 +363,17 @@ def frame_to_row(frame: FrameRecord) -> dict[str, str]:
     cov = frame.position_cov_prior
     for (i, j), (a, b) in zip(_COV_IDX, ("xx", "xy", "xz", "yy", "yz", "zz")):
         row[f"prior_cov_{a}{b}"] = "" if cov is None else _fmt(cov[i, j])
+    row.update(_camera_cells(frame))
     return row
+
+
+def _camera_cells(frame: FrameRecord) -> dict[str, str]:
+    """The SfM model's camera: its COLMAP model name and its parameters, space-separated (cameras.txt)."""
+    params = frame.sfm_camera_params
+    return {
+        "sfm_camera_model": frame.sfm_camera_model or "",
+        "sfm_camera_params": "" if params is None else " ".join(_fmt(v) for v in params),
+    }
 
 
 def frame_from_row(row: dict[str, str]) -> FrameRecord:
@@ -359,8 +395,8 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
         for (i, j), (a, b) in zip(_COV_IDX, ("xx", "xy", "xz", "yy", "yz", "zz")):
             cov[i, j] = cov[j, i] = float(row[f"prior_cov_{a}{b}"])
     prior = pose("prior")
-    if prior is None:
-        raise ValueError(f"frame {row['frame_id']!r} has no prior pose")
+    model = row.get("sfm_camera_model", "")
+    params = row.get("sfm_camera_params", "")
     return FrameRecord(
         frame_id=row["frame_id"],
         agent=row["agent"],
@@ -370,11 +406,14 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
         height=int(row["height"]),
         K=K,
         dist=dist,
-        world_from_cam_prior=prior,
+        world_from_cam_prior=np.eye(4) if prior is None else prior,
         position_cov_prior=cov,
         status=row["status"],  # type: ignore[arg-type]
         world_from_cam_refined=pose("refined"),
         world_from_cam_estimator=pose("estimator"),
+        has_prior=prior is not None,
+        sfm_camera_model=model or None,
+        sfm_camera_params=[float(v) for v in params.split()] if model else None,
     )
 
 
@@ -396,8 +435,7 @@ def read_frames_csv(path: Path) -> list[FrameRecord]:
     try:
         with path.open(newline="", encoding="utf-8") as f:
             reader = csv.DictReader(f)
-            # The estimator columns came later and are optional (a table without a smoothed prior).
-            required = {c for c in CSV_COLUMNS if not c.startswith("estimator_")}
+            required = {c for c in CSV_COLUMNS if not c.startswith(_OPTIONAL_PREFIXES)}
             missing = required - set(reader.fieldnames or ())
             if missing:
                 raise ValueError(f"missing columns: {', '.join(sorted(missing))}")

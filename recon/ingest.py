@@ -237,7 +237,9 @@ def ingest(
         defects = defects or dfs
         tree = StaticTree(statics)
         for ad in data.values():
-            extrinsics[ad.source.agent] = _extrinsic(ad, tree, cfg, warn)
+            # Without poses the camera mount places nothing: no warning about its default.
+            posed = bool(ad.poses or ad.pose_transforms)
+            extrinsics[ad.source.agent] = _extrinsic(ad, tree, cfg, warn if posed else lambda _: None)
         agents.extend(data.values())
 
     with_pose = [a for a in agents if a.poses or a.pose_transforms]
@@ -680,6 +682,7 @@ def _agent_frames(
                 world_from_cam_prior=world_from_cam[i],
                 position_cov_prior=cov_c[i],
                 world_from_cam_estimator=None if estimator_from_cam is None else estimator_from_cam[i],
+                has_prior=has_priors,
             )
         )
         if truth_track is not None and tvalid[i]:

@@ -13,18 +13,31 @@ is republished, so whatever was computed stays usable.
     from recon.pipeline import run
     result = run([Path("mission.mcap")], Path("runs/tower"), load_recon_config("configs/recon.toml"))
 
+Each stage's report carries its verdict (recon.verdicts: `ok`, `degraded: …`, `failed: …`), judged from the
+report with the configured thresholds; resumed stages are re-judged, so changed thresholds apply without a
+rerun. A failed stage does not stop the chain: the later stages make what they can, and
+`RunResult.failed` tells the caller.
+
+A full disk (ENOSPC, or SQLite's "database or disk is full" from COLMAP) becomes an OutOfSpaceError naming
+the stage, the path and the free space; what finished is kept and a rerun resumes.
+
+Warnings that name a path inside the run directory are stored relative to it (`{run}/sfm: …` in the
+reports) and rendered with the directory's current path, so a copied or moved run reports its own path.
+
 Library code only: errors are UserError / InputFileError (the CLI turns them into messages), warnings are
 collected per stage (`RunResult.warnings`), progress goes to an optional `Progress`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -33,7 +46,7 @@ import cv2
 import numpy as np
 
 from aerial_common.config import to_dict
-from aerial_common.errors import InputFileError, UserError
+from aerial_common.errors import InputFileError, OutOfSpaceError, UserError
 from recon import ingest as ingest_mod
 from recon import sources
 from recon.config import ReconConfig
@@ -44,6 +57,7 @@ from recon.keyframes import select_keyframes
 from recon.layout import STAGES, InputLog, RunLayout
 from recon.report import build_report
 from recon.sfm import run_sfm
+from recon.verdicts import Verdict, judge
 
 STAGE_VERSION = 1  # bump to invalidate every stage of existing runs when stage semantics change
 
@@ -57,6 +71,10 @@ class Progress(Protocol):
 
     def end(self) -> None: ...
 
+    def finish(self, stage: str, verdict: Verdict, seconds: float) -> None:
+        """The stage's outputs and report are in place (called after `end`, once per stage that ran)."""
+        ...
+
 
 class NullProgress:
     def begin(self, stage: str, description: str, total: int | None) -> None:
@@ -68,16 +86,38 @@ class NullProgress:
     def end(self) -> None:
         pass
 
+    def finish(self, stage: str, verdict: Verdict, seconds: float) -> None:
+        pass
+
+
+RUN_TOKEN = "{run}"  # stands for the run directory in stored warnings
+
+
+def _store_paths(text: str, root: Path) -> str:
+    """`text` with the run directory written as RUN_TOKEN (see the module docstring)."""
+    r = str(root)
+    return text.replace(r + "/", RUN_TOKEN + "/").replace(r + ":", RUN_TOKEN + ":")
+
+
+def render_paths(text: str, root: Path) -> str:
+    """A stored warning with the run directory's current path."""
+    return text.replace(RUN_TOKEN, str(root))
+
 
 @dataclass(frozen=True)
 class StageResult:
     name: str
     ran: bool  # False: skipped, its report was current
     report: dict[str, Any]
+    root: Path = Path(".")
 
     @property
     def warnings(self) -> list[str]:
-        return list(self.report.get("warnings", []))
+        return [render_paths(w, self.root) for w in self.report.get("warnings", [])]
+
+    @property
+    def verdict(self) -> Verdict:
+        return Verdict.from_dict(self.report.get("verdict")) or Verdict("ok")
 
 
 @dataclass(frozen=True)
@@ -94,6 +134,15 @@ class RunResult:
     @property
     def report(self) -> dict[str, Any]:
         return self.stages[-1].report if self.stages and self.stages[-1].name == "report" else {}
+
+    @property
+    def verdicts(self) -> dict[str, Verdict]:
+        return {s.name: s.verdict for s in self.stages}
+
+    @property
+    def failed(self) -> list[str]:
+        """The stages whose verdict is `failed`."""
+        return [s.name for s in self.stages if s.verdict.level == "failed"]
 
 
 @dataclass
@@ -224,10 +273,9 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)
     layout.points_ply.unlink(missing_ok=True)
+    keeps = "every frame keeps its UWB pose" if has_priors else "no frame gets a pose"
     if len(keyframes) < 2:
-        ctx.warnings.append(
-            f"{layout.root}: {len(keyframes)} keyframe(s): too few for SfM; every frame keeps its UWB pose"
-        )
+        ctx.warnings.append(f"{layout.root}: {len(keyframes)} keyframe(s): too few for SfM; {keeps}")
         result_frames = [f.replace(status="unregistered") for f in keyframes]
         stats: dict[str, Any] = {"registered": 0, "metric": False, "georegistration": "none", "points": 0}
     else:
@@ -244,16 +292,18 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     n_reg = sum(f.status == "registered" for f in result_frames)
     n_unreg = len(result_frames) - n_reg
     if len(keyframes) >= 2 and n_reg == 0:
-        ctx.warnings.append(f"{layout.root}: SfM reconstructed nothing; every frame keeps its UWB pose")
+        ctx.warnings.append(f"{layout.root}: SfM reconstructed nothing; {keeps}")
     elif n_unreg:
         ctx.warnings.append(
             f"{layout.root}: {n_unreg} of {len(result_frames)} keyframes not registered by SfM "
-            "(e.g. too little texture); they keep their UWB poses"
+            "(e.g. too little texture); "
+            + ("they keep their UWB poses" if has_priors else "they have no pose")
         )
     if n_reg and has_priors and not stats.get("metric", False):
         ctx.warnings.append(f"{layout.root}: the model could not be put in the site frame (not metric)")
     keep = (
-        "frames", "registered", "unregistered", "georegistration", "metric", "keypoints", "points",
+        "frames", "registered", "unregistered", "rejected_prior_disagreement", "georegistration", "metric",
+        "keypoints", "points",
         "mean_reprojection_error_px", "mean_track_length", "refined_minus_prior", "timings_s", "pairing",
         "models", "cameras",
     )  # fmt: skip
@@ -288,7 +338,7 @@ def stage_report(ctx: _Context) -> dict[str, Any]:
     """Everything above -> report/report.json, summary.txt, centres.png, errors.png."""
     frames = read_frames_json(ctx.layout.sfm_frames)
     reports = {s: ctx.stage_report(s) for s in STAGES if s != "report"}
-    return build_report(ctx.layout, frames, reports, ctx.cfg.report)
+    return build_report(ctx.layout, frames, reports, ctx.cfg.report, ctx.cfg.checks)
 
 
 _CHAIN: tuple[tuple[str, Callable[[_Context], dict[str, Any]], Callable[[ReconConfig], Any]], ...] = (
@@ -297,7 +347,7 @@ _CHAIN: tuple[tuple[str, Callable[[_Context], dict[str, Any]], Callable[[ReconCo
     ("enhance", stage_enhance, lambda c: c.enhance),
     ("sfm", stage_sfm, lambda c: (c.sfm, c.enhance.enabled)),
     ("dense", stage_dense, lambda c: c.dense),
-    ("report", stage_report, lambda c: c.report),
+    ("report", stage_report, lambda c: (c.report, c.checks)),
 )
 assert tuple(name for name, _, _ in _CHAIN) == STAGES
 
@@ -325,9 +375,11 @@ def run(
     logs = [Path(p) for p in logs]
     inputs = ingest_mod.check_inputs(logs, cfg.ingest)  # before anything is written
     layout = RunLayout(Path(out_dir))
-    resumed = layout.claim(inputs, force)
-    layout.write_json(layout.config, {"config": to_dict(cfg), "logs": [i.to_dict() for i in inputs]})
-    ctx = _Context(layout, cfg, logs, progress or NullProgress())
+    with _space_checked("setup", layout, layout.root):
+        resumed = layout.claim(inputs, force)
+        layout.write_json(layout.config, {"config": to_dict(cfg), "logs": [i.to_dict() for i in inputs]})
+    progress = progress or NullProgress()
+    ctx = _Context(layout, cfg, logs, progress)
     first_forced = STAGES.index(from_stage) if from_stage is not None else len(STAGES)
     key = hashlib.sha256(json.dumps(sorted(i.fingerprint for i in inputs)).encode()).hexdigest()[:32]
     results = []
@@ -335,21 +387,82 @@ def run(
         key = _key(name, section(cfg), key)
         if i < first_forced and layout.stage_done(name, key):
             report = layout.read_stage_report(name) or {}
-            results.append(StageResult(name, False, report))
+            verdict = judge(name, report, cfg.checks).to_dict()
+            if report.get("verdict") != verdict:  # thresholds changed since: re-judged, not rerun
+                report["verdict"] = verdict
+                with _space_checked(name, layout, layout.stage_dir(name)):
+                    layout.write_stage_report(name, report)
+            results.append(StageResult(name, False, report, layout.root))
             continue
         for later in STAGES[i:]:
             layout.invalidate(later)
         ctx.warnings = []
         t0 = time.perf_counter()
-        body = fn(ctx)
-        report = {
-            "stage": name,
-            "status": "done",
-            "key": key,
-            "seconds": time.perf_counter() - t0,
-            **body,
-            "warnings": list(ctx.warnings) if name != "report" else body.get("warnings", []),
-        }
-        layout.write_stage_report(name, report)
-        results.append(StageResult(name, True, layout.read_stage_report(name) or report))
+        with _space_checked(name, layout, layout.stage_dir(name)):
+            body = fn(ctx)
+            warnings = list(ctx.warnings) if name != "report" else body.get("warnings", [])
+            report = {
+                "stage": name,
+                "status": "done",
+                "key": key,
+                "seconds": time.perf_counter() - t0,
+                **body,
+                "warnings": [_store_paths(w, layout.root) for w in warnings],
+            }
+            verdict = judge(name, report, cfg.checks)
+            report["verdict"] = verdict.to_dict()
+            layout.write_stage_report(name, report)
+        results.append(StageResult(name, True, layout.read_stage_report(name) or report, layout.root))
+        progress.finish(name, verdict, float(report["seconds"]))
     return RunResult(layout, resumed, results, inputs)
+
+
+# --------------------------------------------------------------------------- a full disk
+
+
+def _no_space(exc: BaseException) -> tuple[bool, str | None]:
+    """(whether `exc` or an exception it was raised from is an out-of-space error, the file it names)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True, None if e.filename is None else str(e.filename)
+        text = str(e)
+        if isinstance(e, RuntimeError) and ("database or disk is full" in text or "No space left" in text):
+            return True, None
+        e = e.__cause__ or e.__context__
+    return False, None
+
+
+def _megabytes(n: float) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def _tree_bytes(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+
+
+@contextlib.contextmanager
+def _space_checked(stage: str, layout: RunLayout, where: Path) -> Iterator[None]:
+    """Turn an out-of-space error inside the block into one OutOfSpaceError line: the stage, the file
+    (or `where`, the directory the stage writes, when the error names none: a write into an open file,
+    COLMAP's database), the free space there and what the stage had written so far."""
+    try:
+        yield
+    except (OSError, RuntimeError) as exc:
+        full, filename = _no_space(exc)
+        if not full:
+            raise
+        if filename is None and "database or disk is full" in str(exc):
+            filename = str(layout.database)
+        path = Path(filename) if filename else where
+        probe = next((p for p in (path, *path.parents) if p.exists()), Path("/"))
+        free = shutil.disk_usage(probe).free
+        raise OutOfSpaceError(
+            f"{path}: no space left on the device during the {stage} stage ({_megabytes(free)} free there; "
+            f"the stage had written {_megabytes(_tree_bytes(where))} in {where}); free some space and rerun: "
+            "the finished stages are kept"
+        ) from None

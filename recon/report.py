@@ -30,6 +30,7 @@ from aerial_common.config import spec
 from recon.frames import FrameRecord, atomic_write_bytes, atomic_write_text, rotation_difference_deg
 from recon.layout import RunLayout
 from recon.sfm import pose_errors
+from recon.verdicts import VERDICT_MARKS, ChecksConfig, Verdict
 
 STATUS_COLOURS = {
     "registered": "#2ca02c",
@@ -97,19 +98,27 @@ def build_report(
     frames: Sequence[FrameRecord],
     stage_reports: Mapping[str, Mapping[str, Any]],
     cfg: ReportConfig,
+    checks: ChecksConfig | None = None,
 ) -> dict[str, Any]:
-    """The report (a JSON-ready dict); writes the plots and summary.txt into the report directory."""
+    """The report (a JSON-ready dict); writes the plots and summary.txt into the report directory.
+    `checks` decides which SfM residual is too large to print as a figure."""
+    checks = checks or ChecksConfig()
     status = Counter(f.status for f in frames)
     per_agent: dict[str, Counter[str]] = defaultdict(Counter)
     for f in frames:
         per_agent[f.agent][f.status] += 1
     keyframes = [f for f in frames if f.status in ("registered", "unregistered")]
     registered = [f for f in frames if f.status == "registered"]
-    refined = [f for f in registered if f.world_from_cam_refined is not None]
-    d_pos = [float(np.linalg.norm(f.world_from_cam_refined[:3, 3] - f.centre_prior_m)) for f in refined]
-    d_rot = [rotation_difference_deg(f.world_from_cam_prior, f.world_from_cam_refined) for f in refined]
     sfm = dict(stage_reports.get("sfm", {}))
     ingest = stage_reports.get("ingest", {})
+    metric = bool(sfm.get("metric", False))
+    # Refined poses are comparable with the priors (and the truth) only in a metric, site-frame model.
+    refined = [f for f in registered if metric and f.has_prior and f.world_from_cam_refined is not None]
+    d_pos = [float(np.linalg.norm(f.world_from_cam_refined[:3, 3] - f.centre_prior_m)) for f in refined]
+    d_rot = [rotation_difference_deg(f.world_from_cam_prior, f.world_from_cam_refined) for f in refined]
+    reproj = sfm.get("mean_reprojection_error_px")
+    plausible = isinstance(reproj, int | float) and math.isfinite(reproj)
+    plausible = plausible and reproj <= checks.sfm.failed_reprojection_error_px
 
     truth = None
     truth_poses: dict[str, np.ndarray] = {}
@@ -127,7 +136,7 @@ def build_report(
         ]
         truth = {
             "frames_with_truth": len(truth_poses),
-            "refined": dataclasses.asdict(pose_errors(frames, truth_poses, "refined")),
+            "refined": dataclasses.asdict(pose_errors(refined, truth_poses, "refined")),
             "uwb_same_frames": dataclasses.asdict(
                 pose_errors(logged, truth_poses, "prior", frame_ids=reg_ids)
             ),
@@ -152,10 +161,11 @@ def build_report(
         "unregistered": len(keyframes) - len(registered),
         "registration_ratio": (len(registered) / len(keyframes)) if keyframes else None,
         "unregistered_stretches": unregistered_stretches(frames, cfg.stretch_min_frames),
-        "metric": bool(sfm.get("metric", False)),
+        "metric": metric,
         "has_priors": bool(ingest.get("has_priors", False)),
         "georegistration": sfm.get("georegistration"),
-        "mean_reprojection_error_px": sfm.get("mean_reprojection_error_px"),
+        "mean_reprojection_error_px": reproj,
+        "mean_reprojection_error_plausible": plausible,
         "points": sfm.get("points", 0),
         "mean_track_length": sfm.get("mean_track_length"),
         "refined_minus_uwb": {"position_m": _stats(d_pos), "rotation_deg": _stats(d_rot)},
@@ -167,6 +177,7 @@ def build_report(
         "peak_memory_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "outputs": _outputs(layout),
         "warnings": [w for s, r in stage_reports.items() if s != "report" for w in r.get("warnings", [])],
+        "verdicts": {s: r.get("verdict") for s, r in stage_reports.items() if s != "report"},
     }
     plots = []
     if cfg.plots and frames:
@@ -316,8 +327,11 @@ def _f(v: Any, unit: str = "", scale: float = 1.0, digits: int = 3) -> str:
     return f"{v * scale:.{digits}f}{unit}"
 
 
-def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -> Group:
-    """The report as rich tables (what `recon run` prints)."""
+def summary_renderable(
+    report: Mapping[str, Any], run_dir: Path | None = None, verdicts: Mapping[str, Verdict] | None = None
+) -> Group:
+    """The report as rich tables (what `recon run` prints), ending with one verdict line per stage
+    (`verdicts`, else those the report recorded)."""
     parts: list[Any] = []
     fr = report["frames"]
     t = Table(title="frames", title_justify="left")
@@ -333,7 +347,10 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
     line = f"SfM registered {reg} of {kf} keyframes"
     if kf:
         line += f" ({100.0 * reg / kf:.0f} %)"
-    reproj = _f(report["mean_reprojection_error_px"], " px")
+    if report.get("mean_reprojection_error_plausible", True):
+        reproj = _f(report["mean_reprojection_error_px"], " px")
+    else:
+        reproj = "not a plausible figure (see the sfm verdict)"
     line += f", {report['points']} points, mean reprojection error {reproj}"
     parts.append(Text(line))
     if not report["has_priors"]:
@@ -342,12 +359,22 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
         )
     elif not report["metric"] and reg:
         parts.append(Text("the model is not metric (not in the site frame)", style="yellow"))
+    keeps = "they keep their UWB poses" if report["has_priors"] else "no pose"
     for s in report["unregistered_stretches"]:
+        if not report["has_priors"]:  # without priors the height along the flight is unknown
+            parts.append(
+                Text(
+                    f"  unregistered: {s['agent']} t {s['t_start_s']:.1f}–{s['t_end_s']:.1f} s, "
+                    f"{s['frames']} keyframe{'s' if s['frames'] != 1 else ''} ({keeps})",
+                    style="yellow",
+                )
+            )
+            continue
         parts.append(
             Text(
                 f"  unregistered: {s['agent']} t {s['t_start_s']:.1f}–{s['t_end_s']:.1f} s, "
                 f"{s['frames']} keyframe{'s' if s['frames'] != 1 else ''},"
-                f" z {s['z_min_m']:.1f}–{s['z_max_m']:.1f} m (they keep their UWB poses)",
+                f" z {s['z_min_m']:.1f}–{s['z_max_m']:.1f} m ({keeps})",
                 style="yellow",
             )
         )
@@ -404,7 +431,18 @@ def summary_renderable(report: Mapping[str, Any], run_dir: Path | None = None) -
         outs = [v for v in report.get("outputs", {}).values() if v]
         plots = [f"report/{p}" for p in report.get("plots", [])]
         parts.append(Text(f"outputs in {run_dir}: " + ", ".join(outs + plots)))
+    if verdicts is None:
+        verdicts = {
+            s: v for s, d in (report.get("verdicts") or {}).items() if (v := Verdict.from_dict(d)) is not None
+        }
+    parts.extend(verdict_line(stage, v) for stage, v in verdicts.items())
     return Group(*parts)
+
+
+def verdict_line(stage: str, verdict: Verdict) -> Text:
+    """`✓ sfm: ok`, `! sfm: degraded: …`, `✗ sfm: failed: …` (the mark and the colour say the level)."""
+    mark, colour = VERDICT_MARKS[verdict.level]
+    return Text(f"{mark} {stage}: {verdict}", style=colour if verdict.level != "ok" else "")
 
 
 def summary_text(report: Mapping[str, Any]) -> str:

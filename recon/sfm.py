@@ -31,8 +31,11 @@ otherwise pull weakly constrained cameras by decimetres (measured on the sample:
 0.068 → 0.045 m, max 0.38 → 0.20 m, on the same incremental model).
 
 Frames that the kept (largest) model does not register keep their prior pose with status
-"unregistered". Everything pycolmap-specific lives in recon/colmap.py; this module handles
-FrameRecords, configuration, artifacts and statistics.
+"unregistered"; so do frames registered far from their prior (the prior gate), which leave the model
+before it is written: sfm/model holds exactly the registered frames. Registered frames carry the
+model's pose (site frame when metric, the model's own frame otherwise) and the model's camera.
+Everything pycolmap-specific lives in recon/colmap.py; this module handles FrameRecords,
+configuration, artifacts and statistics.
 
 Artifacts in `work_dir`: database.db, model/ (COLMAP binary model, .txt on request), points.ply,
 sfm_stats.json; the model directory and files are written under temporary names, then renamed.
@@ -312,6 +315,17 @@ def _json_ready(x: Any) -> Any:
 # --------------------------------------------------------------------------- the stage
 
 
+def _disagreeing_with_priors(
+    frames: Sequence[FrameRecord], names: Sequence[str], posed: Mapping[str, F64], cfg: SfmConfig
+) -> list[str]:
+    """The registered frames whose refined centre is outside the prior gate (`_agrees_with_prior`)."""
+    return [
+        n
+        for f, n in zip(frames, names)
+        if n in posed and f.has_prior and not _agrees_with_prior(f, posed[n], cfg)
+    ]
+
+
 def _agrees_with_prior(f: FrameRecord, world_from_cam: np.ndarray, cfg: SfmConfig) -> bool:
     """The refined camera centre lies within max(prior_gate_m, prior_gate_sigma·σ) of the UWB prior."""
     cov = f.position_cov_prior
@@ -414,8 +428,13 @@ def run_sfm(
     covs = [_prior_covariance(f, cfg) for f in frames]
     sigmas = np.array([math.sqrt(float(np.trace(c)) / 3.0) for c in covs])
     cam_specs, cam_index = _cameras(frames)
-    images = [colmap.ImageSpec(n, ci, c, cov) for n, ci, c, cov in zip(names, cam_index, centres, covs)]
-    pairing: dict[str, Any] = {"mode": cfg.pairing}
+    images = [
+        colmap.ImageSpec(n, ci, c, cov) if f.has_prior else colmap.ImageSpec(n, ci)
+        for f, n, ci, c, cov in zip(frames, names, cam_index, centres, covs)
+    ]
+    # Spatial pairing needs positions: frames without any prior are matched exhaustively.
+    pairing_mode = cfg.pairing if any(f.has_prior for f in frames) else "exhaustive"
+    pairing: dict[str, Any] = {"mode": pairing_mode}
     # Triangulating at the prior poses needs the intrinsics too: self-calibrating cameras (a focal
     # length guessed to 20 %) go through the incremental mapper.
     from_prior_poses = (
@@ -439,7 +458,7 @@ def run_sfm(
             ),
         )
         t = lap("extract", t)
-        if cfg.pairing == "exhaustive":
+        if pairing_mode == "exhaustive":
             colmap.match_exhaustive(db_path, cfg.num_threads, cfg.min_num_inliers)
             t = lap("match", t)
             pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
@@ -493,6 +512,7 @@ def run_sfm(
         alignment: dict[str, Any] | None = None
         final_ba: dict[str, Any] | None = None
         few_observations = 0
+        rejected: list[str] = []
         model = models[0] if models else None
         if model is not None:
             if cfg.use_prior_position:
@@ -506,9 +526,14 @@ def run_sfm(
                     weak = [n for n, k in model.observations_per_image().items() if k < cfg.min_observations]
                     model.deregister(weak)
                     few_observations = len(weak)
+                rejected = _disagreeing_with_priors(frames, names, model.world_from_cam(), cfg)
+                # Registered far from where the UWB says the camera was: a wrong registration (repetitive,
+                # symmetric structure) is worse than none. It leaves the model before the model is written,
+                # so sfm/model holds exactly the frames the frames table calls registered.
+                model.deregister(rejected)
             elif cfg.align_without_priors:
                 posed = model.world_from_cam()
-                reg = [i for i, n in enumerate(names) if n in posed]
+                reg = [i for i, n in enumerate(names) if n in posed and frames[i].has_prior]
                 sim = model.align_to_locations(
                     [names[i] for i in reg], centres[reg], cfg.align_max_error_m, seed=cfg.seed
                 )
@@ -516,6 +541,9 @@ def run_sfm(
                     georeg = "sim3"
                     alignment = {"scale": sim.scale, "translation_m": sim.translation.tolist()}
                 t = lap("align", t)
+            if model.num_registered == 0:
+                model = None
+        if model is not None:
             model_dir, ply = _write_model(model, work_dir, cfg.write_text_model)
             t = lap("write", t)
         else:
@@ -528,29 +556,31 @@ def run_sfm(
     cpu["total"] = time.process_time() - c_start
 
     posed = model.world_from_cam() if model is not None else {}
+    cameras = model.cameras() if model is not None else {}
     out_frames, d_pos, d_rot = [], [], []
-    disagree = 0
     for f, n in zip(frames, names):
-        if n in posed and georeg == "pose_priors" and not _agrees_with_prior(f, posed[n], cfg):
-            # Registered far from where the UWB says the camera was: a wrong registration (repetitive,
-            # symmetric structure) is worse than none. The frame keeps its UWB pose.
-            disagree += 1
+        if n not in posed:
             out_frames.append(f.replace(status="unregistered", world_from_cam_refined=None))
             continue
-        if n in posed:
-            refined = posed[n] if georeg != "none" else None
-            out_frames.append(f.replace(status="registered", world_from_cam_refined=refined))
-            if refined is not None:
-                d_pos.append(float(np.linalg.norm(refined[:3, 3] - f.centre_prior_m)))
-                d_rot.append(rotation_difference_deg(f.world_from_cam_prior, refined))
-        else:
-            out_frames.append(f.replace(status="unregistered", world_from_cam_refined=None))
+        # The refined pose is in the site frame when the model is metric, else in the model's own frame.
+        cam = cameras[n]
+        out_frames.append(
+            f.replace(
+                status="registered",
+                world_from_cam_refined=posed[n],
+                sfm_camera_model=cam.model,
+                sfm_camera_params=cam.params,
+            )
+        )
+        if georeg != "none" and f.has_prior:
+            d_pos.append(float(np.linalg.norm(posed[n][:3, 3] - f.centre_prior_m)))
+            d_rot.append(rotation_difference_deg(f.world_from_cam_prior, posed[n]))
 
     stats: dict[str, Any] = {
         "frames": len(frames),
-        "registered": len(posed) - disagree,
-        "unregistered": len(frames) - len(posed) + disagree,
-        "rejected_prior_disagreement": disagree,
+        "registered": len(posed),
+        "unregistered": len(frames) - len(posed),
+        "rejected_prior_disagreement": len(rejected),
         "unregistered_few_observations": few_observations,
         "mapper": "prior_poses" if from_prior_poses else "incremental",
         "georegistration": georeg,

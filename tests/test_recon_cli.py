@@ -22,6 +22,9 @@ from tests.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
 from tests.test_ingest import EXTRINSIC, H, K, W, body_pose, noise_jpeg, write_mission_log
 
 runner = CliRunner()
+# Logs of noise images: SfM registers nothing, so its verdict (and the dense stage's) is `failed` and
+# `recon run` exits 3 after writing everything it could.
+NOISE_EXIT = 3
 FAST_TOML = """
 [sfm]
 sift_max_num_features = 1500
@@ -234,7 +237,7 @@ def test_killed_job_resumes_without_losing_work(
     assert not list(out.rglob("*.tmp"))
     monkeypatch.undo()
     r = recon("run", noise_log, "-o", out, "--config", fast_config)
-    assert r.exit_code == 0 and "ingest, keyframes, enhance already done" in r.output
+    assert r.exit_code == NOISE_EXIT and "ingest, keyframes, enhance already done" in r.output
     assert layout.read_stage_report("report") is not None
 
 
@@ -242,11 +245,11 @@ def test_changed_setting_reruns_only_what_it_affects(
     noise_log: Path, fast_config: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
     cfg2 = tmp_path / "clahe.toml"
     cfg2.write_text(FAST_TOML + "\n[enhance]\nclip_limit = 3.0\n")
     r = recon("run", noise_log, "-o", out, "--config", cfg2)
-    assert r.exit_code == 0 and "ingest, keyframes already done" in r.output
+    assert r.exit_code == NOISE_EXIT and "ingest, keyframes already done" in r.output
 
 
 # --------------------------------------------------------------------------- bad input
@@ -273,7 +276,7 @@ def test_truncated_log_completes_with_a_warning(fast_config: Path, tmp_path: Pat
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(0.7 * len(data))])
     r = recon("run", cut, "-o", tmp_path / "run", "--config", fast_config)
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == NOISE_EXIT, r.output
     assert any(
         ln.startswith(f"warning: {cut}: read ") and "log is truncated" in ln for ln in r.stderr.splitlines()
     )
@@ -298,7 +301,7 @@ def test_no_image_topic(tmp_path: Path) -> None:
 def test_no_pose_topic_runs_and_says_not_metric(fast_config: Path, tmp_path: Path) -> None:
     log = write_mission_log(tmp_path / "m.mcap", poses=False, truth=False)
     r = recon("run", log.paths[0], "-o", tmp_path / "run", "--config", fast_config)
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == NOISE_EXIT, r.output
     assert "not metric" in r.stderr and "not metric" in r.stdout
     kf = read_frames_json(RunLayout(tmp_path / "run").keyframes_frames)
     assert all(f.status == "keyframe" for f in kf)  # nothing to select by without poses
@@ -307,18 +310,18 @@ def test_no_pose_topic_runs_and_says_not_metric(fast_config: Path, tmp_path: Pat
 def test_no_calibration_says_self_calibration(fast_config: Path, tmp_path: Path) -> None:
     log = write_mission_log(tmp_path / "m.mcap", calibration=False, truth=False)
     r = recon("run", log.paths[0], "-o", tmp_path / "run", "--config", fast_config)
-    assert r.exit_code == 0 and "no camera calibration; SfM self-calibrates" in r.stderr
+    assert r.exit_code == NOISE_EXIT and "no camera calibration; SfM self-calibrates" in r.stderr
 
 
 def test_undecodable_images_are_counted(fast_config: Path, tmp_path: Path) -> None:
     log = write_mission_log(tmp_path / "m.mcap", bad_images={2: b"\xff\xd8broken"}, truth=False)
     r = recon("run", log.paths[0], "-o", tmp_path / "run", "--config", fast_config)
-    assert r.exit_code == 0 and "1 of 8 images undecodable, skipped" in r.stderr
+    assert r.exit_code == NOISE_EXIT and "1 of 8 images undecodable, skipped" in r.stderr
 
 
 def test_output_directory_of_another_run(noise_log: Path, fast_config: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
     other = write_mission_log(tmp_path / "other.mcap", seed=5, truth=False).paths[0]
     snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     r = recon("run", other, "-o", out, "--config", fast_config)
@@ -326,7 +329,7 @@ def test_output_directory_of_another_run(noise_log: Path, fast_config: Path, tmp
     assert error_line(r).startswith(f"error: {out}: holds a run made from other logs (noise.mcap)")
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot  # nothing overwritten
     r = recon("run", other, "-o", out, "--config", fast_config, "--force")
-    assert r.exit_code == 0
+    assert r.exit_code == NOISE_EXIT
     manifest = json.loads(RunLayout(out).manifest.read_text())
     assert [Path(i["path"]).name for i in manifest["inputs"]] == ["other.mcap"]
 
@@ -375,7 +378,7 @@ def test_ros2_log_runs(ros2_log: Path, fast_config: Path, tmp_path: Path) -> Non
     r = recon(
         "run", ros2_log, "-o", tmp_path / "run", "--config", fast_config, *topics, "--time-offset", "0.02"
     )
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == NOISE_EXIT, r.output
     layout = RunLayout(tmp_path / "run")
     frames = read_frames_json(layout.frames_json)
     assert len(frames) == 6 and {f.agent for f in frames} == {"drone1"}
@@ -414,7 +417,7 @@ def test_export_writes_inside_the_run_and_refuses_escapes(
     from review.store import DefectStore
 
     out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
     layout = RunLayout(out)
     with DefectStore(layout.defects_db) as store:
         store.add(DefectRecord("crack", 4, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0), "approximate", note="<b>x</b>"))

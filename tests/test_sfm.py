@@ -17,6 +17,7 @@ from recon import colmap
 from recon.frames import (
     FrameRecord,
     frames_to_csv,
+    image_name,
     read_frames_csv,
     read_frames_json,
     rotation_difference_deg,
@@ -110,6 +111,34 @@ def test_artifacts_and_stats(prior_run) -> None:
         assert report["usable"] and report["termination"] == "CONVERGENCE"
         assert 0 < report["iterations"] < cfg.ba_max_num_iterations
     assert not list(res.model_dir.parent.glob(".*tmp*"))
+    # sfm/model holds exactly the registered frames, each with its pose and the model's camera.
+    model = colmap.read_model(res.model_dir)
+    reg = {image_name(f): f for f in res.frames if f.status == "registered"}
+    assert set(model.world_from_cam()) == set(reg)
+    for name, cam in model.cameras().items():
+        assert reg[name].sfm_camera_model == cam.model
+        np.testing.assert_array_equal(reg[name].sfm_camera_params, cam.params)
+        np.testing.assert_allclose(reg[name].world_from_cam_refined, model.world_from_cam()[name])
+
+
+def test_a_registration_far_from_its_prior_leaves_the_model(scene) -> None:
+    """A frame whose prior is 5 m off registers by its images (incremental mapper), lands outside the
+    prior gate and is rejected: unregistered in the frames and absent from the written model."""
+    root, ds, frames, _ = scene
+    subset = list(ds.frames[:12])
+    moved = subset[5].world_from_cam_prior.copy()
+    moved[:3, 3] += (0.0, 0.0, 5.0)
+    subset[5] = subset[5].replace(world_from_cam_prior=moved)
+    cfg = SfmConfig(**FAST, mapper="incremental")
+    res = run_sfm(subset, ds.image_dir, root / "run_gate", cfg, None)
+    assert res.stats["rejected_prior_disagreement"] == 1
+    bad = res.frames[5]
+    assert bad.status == "unregistered" and bad.world_from_cam_refined is None
+    assert bad.sfm_camera_model is None
+    names = set(colmap.read_model(res.model_dir).world_from_cam())
+    assert image_name(bad) not in names
+    assert names == {image_name(f) for f in res.frames if f.status == "registered"} and len(names) >= 10
+    assert res.stats["registered"] == len(names)
 
 
 def test_featureless_frame_stays_unregistered_with_its_prior(scene, prior_run) -> None:
@@ -127,7 +156,10 @@ def test_without_priors_the_model_is_not_metric(scene) -> None:
     res = run_sfm(subset, ds.image_dir, root / "run_free", cfg, None)
     assert res.model_dir is not None and res.model_dir.is_dir()
     assert res.num_registered >= 14 and res.georegistration == "none" and not res.metric
-    assert all(f.world_from_cam_refined is None for f in res.frames)  # no site-frame pose to give
+    # Registered frames carry the model's pose (in its own frame, not the site's) and the model's camera.
+    reg = [f for f in res.frames if f.status == "registered"]
+    assert all(f.world_from_cam_refined is not None and f.sfm_camera_model == "PINHOLE" for f in reg)
+    assert set(colmap.read_model(res.model_dir).world_from_cam()) == {image_name(f) for f in reg}
     # The same with a similarity onto the priors afterwards (the plain-COLMAP baseline path).
     aligned = run_sfm(
         subset,
