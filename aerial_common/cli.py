@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 import sys
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -10,6 +11,14 @@ from typing import Any, TypeVar
 from aerial_common.errors import UserError
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def finite_option(option: str, value: float | None) -> float | None:
+    """`value` of a float command-line option, or a UserError naming `option` when it is NaN or ±inf
+    (click parses "nan" and "inf" as floats, and NaN passes every range check)."""
+    if value is not None and not math.isfinite(value):
+        raise UserError(f"{option} {value!r} is not a finite number")
+    return value
 
 
 def user_errors(fn: F) -> F:

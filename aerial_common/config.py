@@ -2,7 +2,8 @@
 
 A schema is a frozen dataclass whose fields carry their valid range or choices through `spec(...)`.
 `load_config(path, Schema)` reads TOML, rejects unknown keys (naming the file, the key and the known
-keys), wrong types, out-of-range values and values outside `choices`, then runs each dataclass's
+keys), wrong types, non-finite numbers (NaN always; ±inf unless the field's `spec(allow_inf=True)`),
+out-of-range values and values outside `choices`, then runs each dataclass's
 optional `validate()` method for cross-field checks. A file may start with `extends = "other.toml"`
 (relative to itself): the other file is loaded first and this one's tables are merged over it.
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import types
 import typing
@@ -35,9 +37,11 @@ def spec(
     choices: tuple[Any, ...] | None = None,
     doc: str = "",
     default_factory: Any = _MISSING,
+    allow_inf: bool = False,
 ) -> Any:
-    """A dataclass field with validation metadata: inclusive range [lo, hi] and/or allowed choices."""
-    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    """A dataclass field with validation metadata: inclusive range [lo, hi] and/or allowed choices.
+    A float field rejects NaN always and ±inf unless `allow_inf`."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc, "allow_inf": allow_inf}
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if default is _MISSING:
@@ -147,12 +151,14 @@ def _convert(value: Any, tp: Any, meta: Any, source: str, where: str) -> Any:
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{source}: '{where}' must be an array, got {type(value).__name__}")
+        elem = {"allow_inf": (meta or {}).get("allow_inf", False)}  # ranges are checked below, per element
         if len(args) == 2 and args[1] is Ellipsis:
-            items = [_convert(v, args[0], {}, source, f"{where}[{i}]") for i, v in enumerate(value)]
+            items = [_convert(v, args[0], elem, source, f"{where}[{i}]") for i, v in enumerate(value)]
         else:
             if len(value) != len(args):
                 raise ConfigError(f"{source}: '{where}' must have {len(args)} elements, got {len(value)}")
-            items = [_convert(v, a, {}, source, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+            pairs = enumerate(zip(value, args))
+            items = [_convert(v, a, elem, source, f"{where}[{i}]") for i, (v, a) in pairs]
         out = tuple(items)
         _check_range_seq(out, meta, source, where)
         return out
@@ -167,6 +173,9 @@ def _convert(value: Any, tp: Any, meta: Any, source: str, where: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{source}: '{where}' must be a number, got {value!r}")
         value = float(value)
+        # NaN compares false with every bound, so the range check below would let it through.
+        if math.isnan(value) or (math.isinf(value) and not (meta or {}).get("allow_inf", False)):
+            raise ConfigError(f"{source}: '{where}' = {value!r} is not a finite number")
     elif tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{source}: '{where}' must be a string, got {value!r}")

@@ -22,7 +22,7 @@ from rich.progress import Progress as RichProgressBar
 from rich.table import Table
 
 from aerial_common import logcontract as lc
-from aerial_common.cli import user_errors
+from aerial_common.cli import finite_option, user_errors
 
 app = typer.Typer(
     add_completion=False,
@@ -142,6 +142,7 @@ def run(
     from recon.pipeline import run as run_pipeline
     from recon.report import summary_renderable
 
+    finite_option("--time-offset", time_offset)
     cfg = load_recon_config(config, _overrides(image_topic, pose_topic, time_offset))
     err = _stderr_console()
     result = run_pipeline(
@@ -294,6 +295,7 @@ def export(
     from recon.layout import RunLayout
     from review.export import ExportConfig, export_defects, export_revisit
 
+    finite_option("--standoff", standoff)
     cfg = load_config(config, ExportConfig) if config is not None else ExportConfig()
     layout = RunLayout(run_dir)
     layout.read_manifest()  # a one-line error for a directory that is not a run

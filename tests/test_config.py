@@ -55,6 +55,10 @@ def test_defaults_and_values(tmp_path):
         ("homes = [[1, 2, 3]]", "'homes[0]' must have 2 elements"),
         ('count = 5\ncolour = "blue"', "blue allows at most 4"),
         ("count = ", "not valid TOML"),
+        ("[inner]\nspeed_mps = nan", "'inner.speed_mps' = nan is not a finite number"),
+        ("[inner]\nspeed_mps = inf", "'inner.speed_mps' = inf is not a finite number"),
+        ("optional = -inf", "'optional' = -inf is not a finite number"),
+        ("homes = [[1, nan]]", "'homes[0][1]' = nan is not a finite number"),
     ],
 )
 def test_errors_name_file_and_key(tmp_path, text, fragment):
@@ -88,3 +92,14 @@ def test_overrides_and_frozen():
     assert cfg.inner.speed_mps == 4.0
     with pytest.raises(AttributeError):
         cfg.count = 3  # type: ignore[misc]
+
+
+@dataclass(frozen=True)
+class Unbounded:
+    limit: float = spec(1.0, lo=0.0, allow_inf=True)
+
+
+def test_nan_is_refused_even_where_inf_is_allowed():
+    assert from_dict({"limit": float("inf")}, Unbounded).limit == float("inf")
+    with pytest.raises(ConfigError, match=r"^cli: 'limit' = nan is not a finite number$"):
+        from_dict({"limit": float("nan")}, Unbounded, source="cli")

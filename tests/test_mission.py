@@ -63,11 +63,15 @@ def test_shipped_configs_load(name):
         ('[wind]\npreset = "hurricane"\n', "'wind.preset' = 'hurricane' is not one of"),
         ("[planner]\nflight_time_budget_s = 40.0\n", "but the flight-time budget is 40 s"),
         ("[uwb]\nmax_range_m = 16.0\n", "UWB anchor(s) in reach"),
+        ("[planner]\nspeed_mps = nan\n", "'planner.speed_mps' = nan is not a finite number"),
+        ("[planner]\nsafety_distance_m = nan\n", "'planner.safety_distance_m' = nan is not a finite"),
     ],
 )
 def test_bad_configuration_is_one_line_and_exit_2(tmp_path, extra, fragment):
-    # TOML forbids repeating a table, so fold the extra table into the base text where it exists.
-    text = TINY
+    # TOML forbids repeating a table or a key, so fold the extra table into the base text where it exists
+    # and drop the base's own line for a key the extra sets.
+    keys = {ln.split("=")[0].strip() for ln in extra.splitlines() if "=" in ln}
+    text = "".join(ln for ln in TINY.splitlines(keepends=True) if ln.split("=")[0].strip() not in keys)
     header = extra.split("\n", 1)[0]
     if header in text:
         text = text.replace(header + "\n", extra)

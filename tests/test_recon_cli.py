@@ -314,6 +314,8 @@ def test_undecodable_images_are_counted(fast_config: Path, tmp_path: Path) -> No
     log = write_mission_log(tmp_path / "m.mcap", bad_images={2: b"\xff\xd8broken"}, truth=False)
     r = recon("run", log.paths[0], "-o", tmp_path / "run", "--config", fast_config)
     assert r.exit_code == 0 and "1 of 8 images undecodable, skipped" in r.stderr
+    # The reason names the message (its stamp), never a Python object's repr.
+    assert "BytesIO" not in r.stderr and "skipped (image stamped " in r.stderr
 
 
 def test_output_directory_of_another_run(noise_log: Path, fast_config: Path, tmp_path: Path) -> None:
@@ -342,6 +344,20 @@ def test_bad_config_key(noise_log: Path, tmp_path: Path) -> None:
     cfg.write_text("[sfm]\nnum_thread = 2\n")
     r = recon("run", noise_log, "-o", tmp_path / "run", "--config", cfg)
     assert r.exit_code == 2 and error_line(r).startswith(f"error: {cfg}: unknown key 'sfm.num_thread'")
+
+
+@pytest.mark.parametrize("how", ["option", "config"])
+def test_non_finite_time_offset_is_refused_before_any_work(noise_log: Path, tmp_path: Path, how: str) -> None:
+    out = tmp_path / "run"
+    if how == "option":
+        r = recon("run", noise_log, "-o", out, "--time-offset", "nan")
+        assert error_line(r) == "error: --time-offset nan is not a finite number"
+    else:
+        cfg = tmp_path / "nan.toml"
+        cfg.write_text("[ingest]\ntime_offset_s = nan\n")
+        r = recon("run", noise_log, "-o", out, "--config", cfg)
+        assert error_line(r) == f"error: {cfg}: 'ingest.time_offset_s' = nan is not a finite number"
+    assert r.exit_code == 2 and not out.exists()
 
 
 def test_unknown_topic_option(noise_log: Path, tmp_path: Path) -> None:
