@@ -10,6 +10,7 @@ line on stderr and exit code 2 (aerial_common.cli.user_errors).
 from __future__ import annotations
 
 import ipaddress
+import socket
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -50,6 +51,27 @@ def exposure_warning(host: str) -> str | None:
     )
 
 
+def check_host(host: str) -> None:
+    """Resolve `host` and bind every address it gives (on port 0: the address is tested, not the port), as
+    the server's own bind will; a UserError in one line otherwise. The server's start loop takes any bind
+    error for a busy port and tries the next one, so an address no interface holds would never fail."""
+    name = host.strip().strip("[]") or None  # empty: every interface, as the server reads it
+    try:
+        infos = socket.getaddrinfo(name, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        reason = exc.strerror if isinstance(exc, socket.gaierror) else str(exc)
+        raise UserError(f"--host {host}: cannot resolve this name ({reason})") from None
+    for family, kind, proto, _, addr in infos:
+        with socket.socket(family, kind, proto) as sock:
+            try:
+                sock.bind((addr[0], 0, *addr[2:]))
+            except OSError as exc:
+                raise UserError(
+                    f"--host {host}: cannot listen on {addr[0]}: {exc.strerror or exc} (is it an address of "
+                    "this machine?)"
+                ) from None
+
+
 @app.command()
 @user_errors
 def serve(
@@ -62,9 +84,10 @@ def serve(
     ] = 8080,
     inspector: Annotated[str, typer.Option(help="default inspector name in the defect form")] = "",
 ) -> None:
-    """Serve the viewer for RUN until Ctrl-C."""
+    """Serve the viewer for RUN until Ctrl-C or SIGTERM."""
     from review.app import serve as serve_app
 
+    check_host(host)
     warning = exposure_warning(host)
     if warning:
         print(warning, file=sys.stderr)
@@ -78,3 +101,5 @@ def serve(
         serve_app(run, host=host, port=port, inspector=inspector, on_ready=ready)
     except OSError as exc:
         raise UserError(f"cannot serve on {host}:{port} ({exc.strerror or exc})") from None
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the normal end of a server, after a clean shutdown
+        print("review: stopped", file=sys.stderr)

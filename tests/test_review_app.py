@@ -339,6 +339,53 @@ def test_serving_beyond_loopback_warns(run_dir: Path, monkeypatch: pytest.Monkey
     assert res.exit_code == 0 and "warning" not in res.output and seen["host"] == "127.0.0.1"
 
 
+@pytest.mark.parametrize(
+    ("host", "fragment"),
+    [
+        ("nosuchhost.invalid", "--host nosuchhost.invalid: cannot resolve this name"),
+        ("192.0.2.99", "--host 192.0.2.99: cannot listen on 192.0.2.99: "),  # a documentation address
+    ],
+)
+def test_a_host_that_cannot_be_bound_fails_in_one_line(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch, host: str, fragment: str
+) -> None:
+    import review.app
+
+    def never(*args, **kwargs):  # noqa: ANN002, ANN003 - the server must not start
+        raise AssertionError("the server started")
+
+    monkeypatch.setattr(review.app, "serve", never)
+    res = CliRunner().invoke(cli_app, ["serve", str(run_dir), "--host", host, "--port", "0"])
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {fragment}"), res.output
+
+
+def test_sigterm_stops_the_server_cleanly(run_dir: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    code = "from review.cli import app; app()"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "serve", str(run_dir), "--port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "Ctrl-C to stop" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "review: stopped" in err
+
+
 @pytest.mark.parametrize("kind", ["web_mesh", "sparse"])
 def test_model_fallbacks_are_drawn_recentred(tmp_path: Path, kind: str) -> None:
     layout = make_run(tmp_path / "run", mesh=False, n_per_agent=2)
