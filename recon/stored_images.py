@@ -33,7 +33,10 @@ def _check_encoded(data: bytes, verify: bool) -> tuple[str, int, int]:
             if fmt == "JPEG":
                 im.draft("L", (max(1, w // 8), max(1, h // 8)))  # DCT scaling: checks the data, fast
             im.load()
-    except (OSError, UnidentifiedImageError, SyntaxError) as exc:
+    except UnidentifiedImageError:
+        # Pillow's own message names the in-memory buffer object (`<_io.BytesIO object at 0x…>`).
+        raise ValueError("not a JPEG or PNG image (unrecognised data)") from None
+    except (OSError, SyntaxError) as exc:
         raise ValueError(str(exc) or type(exc).__name__) from None
     return (".jpg" if fmt == "JPEG" else ".png"), int(w), int(h)
 
@@ -80,7 +83,16 @@ def _raw_to_png(msg: mr.RawImageMsg) -> tuple[bytes, int, int]:
 
 
 def store_image(msg: mr.ImageMsg | mr.RawImageMsg, out_dir: Path, stem: str, verify: bool) -> StoredImage:
-    """Write the image under `out_dir/stem.<ext>`: compressed bytes unchanged, raw pixels as PNG."""
+    """Write the image under `out_dir/stem.<ext>`: compressed bytes unchanged, raw pixels as PNG.
+    An undecodable image raises ValueError naming its stamp."""
+    try:
+        return _store(msg, out_dir, stem, verify)
+    except ValueError as exc:
+        s, ns = divmod(msg.stamp_ns, 1_000_000_000)
+        raise ValueError(f"image stamped {s}.{ns:09d} s: {exc}") from None
+
+
+def _store(msg: mr.ImageMsg | mr.RawImageMsg, out_dir: Path, stem: str, verify: bool) -> StoredImage:
     if isinstance(msg, mr.RawImageMsg):
         data, w, h = _raw_to_png(msg)
         ext = ".png"
