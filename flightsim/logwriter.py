@@ -332,6 +332,8 @@ class McapLogWriter:
             for f in self._all_files:
                 f.metadata(lc.METADATA_SITE, site.to_metadata())
                 f.metadata(lc.METADATA_RECORDING, self._recording_metadata(f))
+                if ground_truth:  # early, so a log cut short by a crash still says it holds truth
+                    f.metadata(lc.METADATA_GROUND_TRUTH, self._ground_truth_metadata())
                 f.proto(lc.TOPIC_SITE_ANCHORS, self._anchor_scene(), self._start_ns)
         except BaseException:
             self.abort()
@@ -451,17 +453,21 @@ class McapLogWriter:
         self._closed = True
 
     def _write_final_records(self) -> None:
-        """Queued ranges and the ground_truth record (it names the defect count, known only at the end)."""
+        """Queued ranges and the final ground_truth record: it repeats the one written at the start and adds
+        the defect count, known only at the end (readers keep the last record of a name)."""
         for agent in self.agents:
             self._flush_uwb(agent, None)
         if not self.ground_truth:
             return
+        for f in self._all_files:
+            f.metadata(lc.METADATA_GROUND_TRUTH, self._ground_truth_metadata())
+
+    def _ground_truth_metadata(self) -> dict[str, str]:
         gt = {"ground_truth": "true", "truth_prefix": lc.TRUTH_PREFIX}
         if self._defect_count is not None:
             gt["defects_attachment"] = lc.ATTACHMENT_DEFECTS_TRUTH
             gt["defect_count"] = str(self._defect_count)
-        for f in self._all_files:
-            f.metadata(lc.METADATA_GROUND_TRUTH, gt)
+        return gt
 
     def __enter__(self) -> McapLogWriter:
         return self

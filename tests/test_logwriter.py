@@ -348,6 +348,24 @@ def test_crash_before_close_leaves_nothing_under_the_final_name(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_truncated_log_still_declares_its_ground_truth(tmp_path):
+    from typer.testing import CliRunner
+
+    from recon import mcap_reader as mr
+    from recon.cli import app as recon_app
+
+    path = tmp_path / "small-chunks.mcap"  # chunks flushed as they fill, so a cut loses the file's end
+    write_mission(path, chunk_size_bytes=16384)
+    full = mr.read_index(path).metadata[lc.METADATA_GROUND_TRUTH]
+    assert full["defect_count"] == str(len(DEFECTS))  # the closing record, with the defect count, wins
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    idx = mr.read_index(cut)
+    assert idx.truncated and idx.metadata[lc.METADATA_GROUND_TRUTH]["ground_truth"] == "true"
+    res = CliRunner().invoke(recon_app, ["info", str(cut)])
+    assert res.exit_code == 0 and "ground truth: yes" in res.output, res.output
+
+
 def test_without_ground_truth_the_log_has_no_truth(tmp_path):
     path = tmp_path / "real.mcap"
     write_mission(path, ground_truth=False, rates=LogRates(estimate_hz=0.0, nav_state_hz=0.0, truth_hz=0.0))
