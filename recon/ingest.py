@@ -40,6 +40,7 @@ from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam
+from recon import logs
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
@@ -136,7 +137,7 @@ class IngestOutput:
 def describe_inputs(paths: Sequence[Path]) -> list[InputLog]:
     out = []
     for p in paths:
-        idx = mr.read_index(p)
+        idx = logs.read_index(p)
         out.append(InputLog(str(Path(p).resolve()), idx.size_bytes, idx.fingerprint))
     dup = {i.fingerprint for i in out if sum(j.fingerprint == i.fingerprint for j in out) > 1}
     if dup:
@@ -151,7 +152,7 @@ def check_inputs(paths: Sequence[Path], cfg: IngestConfig) -> list[InputLog]:
     if not paths:
         raise InputFileError("no input logs given")
     inputs = describe_inputs(paths)
-    indexes = [mr.read_index(p) for p in paths]
+    indexes = [logs.read_index(p) for p in paths]
     for ix in indexes:
         plan_sources(ix, cfg)
     named = set(cfg.image_topics) | set(cfg.pose_topics) | set(cfg.calibration_topics)
@@ -214,7 +215,7 @@ def ingest(
     advance = advance or (lambda n: None)
     paths = [Path(p) for p in log_paths]
     inputs = check_inputs(paths, cfg)
-    indexes = [mr.read_index(p) for p in paths]
+    indexes = [logs.read_index(p) for p in paths]
     plans = _resolve_agent_names([plan_sources(ix, cfg) for ix in indexes], warn)
 
     site, site_md = _site(indexes, warn)
@@ -411,7 +412,7 @@ def _read_log(
     topics |= set(by_imu) | set(by_range)
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
-    with mr.McapLog(path) as log:
+    with logs.open_log(path) as log:
         for m in log.messages(sorted(topics)):
             if m.topic in data:
                 ad = data[m.topic]
@@ -708,7 +709,7 @@ class LogDescription:
 
 
 def describe_log(path: Path, cfg: IngestConfig) -> LogDescription:
-    index = mr.read_index(path)
+    index = logs.read_index(path)
     try:
         sources = plan_sources(index, cfg)
         problem = ""

@@ -1,0 +1,86 @@
+"""ROS bags (rosbag2 .db3 / .mcap, ROS 1 .bag) read through rosbags: the same frames as the MCAP they were
+converted from, and the damaged-bag cases."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aerial_common.errors import InputFileError
+from recon import logs
+from recon.ingest import IngestConfig, check_inputs, ingest
+from recon.layout import RunLayout
+from recon.rosbag_writer import convert_log
+from tests.ros2_fixture import write_ros2_log
+from tests.test_ingest import EXTRINSIC, D, H, K, W, _ros2_inputs
+
+
+def _mcap(tmp_path: Path) -> Path:
+    _, imgs, poses = _ros2_inputs(np.random.default_rng(7), n_img=5)
+    return write_ros2_log(
+        tmp_path / "flight.mcap", images=imgs, poses=poses, body_from_cam=EXTRINSIC, K=K, D=D, width=W,
+        height=H,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("fmt", ["db3", "mcap", "ros1"])
+def test_bag_reads_like_the_mcap(tmp_path: Path, fmt: str) -> None:
+    src = _mcap(tmp_path)
+    bag = convert_log(src, tmp_path / ("flight.bag" if fmt == "ros1" else f"flight_{fmt}"), fmt)
+    a, b = logs.read_index(src), logs.read_index(bag)
+    assert b.indexed and not b.truncated
+    for topic, ch in a.channels.items():
+        assert b.channels[topic].count == ch.count  # same topics, same counts, type by schema
+        assert b.channels[topic].kind == ch.kind
+    ref = ingest([src], RunLayout(tmp_path / "run_mcap"), IngestConfig())
+    out = ingest([bag], RunLayout(tmp_path / "run_bag"), IngestConfig())
+    assert [f.frame_id for f in out.frames] == [f.frame_id for f in ref.frames]
+    for f, g in zip(out.frames, ref.frames):
+        np.testing.assert_allclose(f.world_from_cam_prior, g.world_from_cam_prior, atol=1e-9)
+        np.testing.assert_allclose(f.K, g.K)
+        np.testing.assert_allclose(f.position_cov_prior, g.position_cov_prior, atol=1e-12)
+        assert f.t_s == pytest.approx(g.t_s, abs=1e-9)
+
+
+def test_rosbag2_without_metadata_or_storage(tmp_path: Path) -> None:
+    bag = convert_log(_mcap(tmp_path), tmp_path / "b2", "db3")
+    broken = tmp_path / "no_meta"
+    shutil.copytree(bag, broken)
+    (broken / "metadata.yaml").unlink()
+    with pytest.raises(InputFileError, match=r"no_meta: no metadata\.yaml"):
+        check_inputs([broken], IngestConfig())
+    gone = tmp_path / "no_storage"
+    shutil.copytree(bag, gone)
+    for p in gone.glob("*.db3"):
+        p.unlink()
+    with pytest.raises(InputFileError, match=r"no_storage: storage file .*\.db3 named by metadata\.yaml"):
+        check_inputs([gone], IngestConfig())
+
+
+def test_truncated_ros1_bag_is_salvaged(tmp_path: Path) -> None:
+    src = _mcap(tmp_path)
+    bag = convert_log(src, tmp_path / "whole.bag", "ros1")
+    full = logs.read_index(bag)
+    cut = tmp_path / "cut.bag"
+    data = bag.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])  # the index at the end and the last chunks are lost
+    idx = logs.read_index(cut)
+    assert not idx.indexed and idx.truncated and "record by record" in idx.problem
+    assert 0 < idx.message_count < full.message_count
+    out = ingest([cut], RunLayout(tmp_path / "run"), IngestConfig())
+    assert 0 < len(out.frames) < 5
+    assert any("cut.bag" in w and "truncated" in w for w in out.warnings)
+    ref = ingest([bag], RunLayout(tmp_path / "ref"), IngestConfig())
+    by_id = {f.frame_id: f for f in ref.frames}
+    for f in out.frames:  # what was salvaged is what the whole bag holds
+        np.testing.assert_allclose(f.world_from_cam_prior, by_id[f.frame_id].world_from_cam_prior, atol=1e-9)
+
+
+def test_not_a_bag(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"not a bag at all\n" * 10)
+    with pytest.raises(InputFileError, match=r"junk\.bag: not a readable ROS 1 bag"):
+        logs.read_index(junk)
