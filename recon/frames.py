@@ -378,17 +378,21 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
     )
 
 
-def frames_to_csv(frames: Iterable[FrameRecord]) -> str:
+def frames_to_csv(frames: Iterable[FrameRecord], extra: dict[str, dict[str, str]] | None = None) -> str:
+    """The CSV table; `extra` (frame id -> more columns, e.g. recon.frame_geo's) adds columns at the end."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    more = list(next(iter(extra.values()), {})) if extra else []
+    w = csv.DictWriter(buf, fieldnames=[*CSV_COLUMNS, *more], lineterminator="\n")
     w.writeheader()
     for f in frames:
-        w.writerow(frame_to_row(f))
+        w.writerow({**frame_to_row(f), **(extra or {}).get(f.frame_id, dict.fromkeys(more, ""))})
     return buf.getvalue()
 
 
-def write_frames_csv(path: Path, frames: Iterable[FrameRecord]) -> None:
-    atomic_write_text(path, frames_to_csv(frames))
+def write_frames_csv(
+    path: Path, frames: Iterable[FrameRecord], extra: dict[str, dict[str, str]] | None = None
+) -> None:
+    atomic_write_text(path, frames_to_csv(frames, extra))
 
 
 def read_frames_csv(path: Path) -> list[FrameRecord]:

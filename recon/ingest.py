@@ -35,12 +35,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam
-from recon import logs
+from recon import frame_geo, logs, photos
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
@@ -86,6 +87,9 @@ class IngestConfig:
     read_ground_truth: bool = spec(True, doc="read /truth/* of simulated logs into ingest/truth.json")
     smoother: SmootherConfig = spec(
         default_factory=SmootherConfig, doc="recon.smoother: the pose priors re-estimated from IMU + UWB"
+    )
+    photos: photos.PhotoConfig = spec(
+        default_factory=photos.PhotoConfig, doc="recon.photos: photo folders (EXIF / XMP GPS priors)"
     )
 
     def validate(self) -> None:
@@ -151,6 +155,8 @@ def check_inputs(paths: Sequence[Path], cfg: IngestConfig) -> list[InputLog]:
     readable, none given twice, each with an image topic, every named topic in some log."""
     if not paths:
         raise InputFileError("no input logs given")
+    if photos.is_photo_input(paths):
+        return photos.describe_photos(paths)
     inputs = describe_inputs(paths)
     indexes = [logs.read_index(p) for p in paths]
     for ix in indexes:
@@ -215,6 +221,8 @@ def ingest(
     advance = advance or (lambda n: None)
     paths = [Path(p) for p in log_paths]
     inputs = check_inputs(paths, cfg)
+    if photos.is_photo_input(paths):
+        return _ingest_photos(paths, layout, cfg, advance, inputs)
     indexes = [logs.read_index(p) for p in paths]
     plans = _resolve_agent_names([plan_sources(ix, cfg) for ix in indexes], warn)
 
@@ -299,6 +307,7 @@ def ingest(
         )
     _publish(layout, tmp, frames, site_md, structure, truth_poses if has_truth else None, defects)
     layout.write_json(layout.trajectories_json, trajectories_doc(tracks, t0_ns))
+    frame_geo.write_sources(layout, _log_sources(agents, {f.image_path: f.frame_id for f in frames}))
     report = {
         "logs": log_reports,
         "agents": agent_reports,
@@ -313,6 +322,38 @@ def ingest(
     }
     # ROS drivers publish CameraInfo with every image: say each problem once.
     return IngestOutput(frames, has_priors, report, list(dict.fromkeys(warnings)), inputs)
+
+
+def _log_sources(agents: Sequence[_AgentData], frame_of: dict[str, str]) -> dict[str, dict[str, Any]]:
+    """frame id -> where its image came from: the log, the topic and the image stamp (ns)."""
+    out = {}
+    for ad in agents:
+        for im in ad.images:
+            if im.rel_path in frame_of:
+                src = f"{ad.source.log.name}:{ad.source.image_topic}@{im.stamp_ns}"
+                out[frame_of[im.rel_path]] = {"source": src, "position_prior": True}
+    return out
+
+
+def _ingest_photos(
+    paths: Sequence[Path], layout: RunLayout, cfg: IngestConfig, advance: Advance, inputs: list[InputLog]
+) -> IngestOutput:
+    """A photo folder (recon.photos): the frames, the georeference as the site record, their sources."""
+    out = photos.ingest_photos(paths, layout, cfg.photos, advance)
+    _publish(layout, layout.images_tmp_dir, out.frames, out.site, None, None, [])
+    tracks = []
+    for agent in dict.fromkeys(f.agent for f in out.frames):
+        own = [f for f in out.frames if f.agent == agent and out.sources[f.frame_id]["position_prior"]]
+        if not own:
+            tracks.append(AgentTrajectory(agent, None, None, None, None))
+            continue
+        t = np.array([round(f.t_s * 1e9) for f in own], dtype=np.int64)
+        pos = np.array([f.centre_prior_m for f in own]).reshape(-1, 3)
+        quat = Rotation.from_matrix([f.world_from_cam_prior[:3, :3] for f in own]).as_quat().reshape(-1, 4)
+        tracks.append(AgentTrajectory(agent, t, pos, quat, None))
+    layout.write_json(layout.trajectories_json, trajectories_doc(tracks, 0))
+    frame_geo.write_sources(layout, out.sources)
+    return IngestOutput(out.frames, out.has_priors, out.report, out.warnings, inputs)
 
 
 def _publish(

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from aerial_common.errors import InputFileError, UserError
+from recon import frame_geo
 from recon.frames import FrameRecord, atomic_write_text, read_frames_json, write_frames_csv, write_frames_json
 
 STAGES: tuple[str, ...] = ("ingest", "keyframes", "enhance", "sfm", "dense", "report")
@@ -323,7 +324,8 @@ class RunLayout:
     def publish_frames(self, frames: Sequence[FrameRecord]) -> None:
         """The run's frames table (JSON + CSV) that users and review open."""
         write_frames_json(self.frames_json, frames)
-        write_frames_csv(self.frames_csv, frames)
+        # With the sources and the WGS84 columns, when the run has them.
+        write_frames_csv(self.frames_csv, frames, frame_geo.columns(self, frames))
 
     def load_frames(self) -> list[FrameRecord]:
         return read_frames_json(self.frames_json)

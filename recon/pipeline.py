@@ -141,10 +141,13 @@ def stage_keyframes(ctx: _Context) -> dict[str, Any]:
     """ingest/frames.json -> keyframes/frames.json (status keyframe / not_keyframe / rejected_blur)."""
     frames = read_frames_json(ctx.layout.ingest_frames)
     has_priors = bool(ctx.stage_report("ingest").get("has_priors"))
+    photos = ctx.stage_report("ingest").get("input") == "photos"
     decode = _decode_grey(ctx.layout)
     ctx.progress.begin("keyframes", "selecting keyframes", None)
     try:
-        if has_priors:
+        if photos:  # every photo of a folder was taken on purpose: all go to SfM
+            out, summary = _stride_keyframes(frames, 1)
+        elif has_priors:
 
             def counted(frame: FrameRecord) -> np.ndarray:
                 ctx.progress.advance(1)
@@ -220,6 +223,11 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     cfg = ctx.cfg.sfm
     if not has_priors:
         cfg = dataclasses.replace(cfg, use_prior_position=False, align_without_priors=False)
+    if ctx.stage_report("ingest").get("input") == "photos":
+        # EXIF focal lengths are nominal and the gimbal attitudes unverified: refine the intrinsics and
+        # register from the images, with the GPS as (robust) position priors only.
+        mapper = "incremental" if cfg.mapper == "prior_poses" else cfg.mapper
+        cfg = dataclasses.replace(cfg, mapper=mapper, refine_intrinsics=True)
     image_dir = layout.enhanced_dir if ctx.cfg.enhance.enabled else layout.images_dir
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)

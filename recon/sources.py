@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
-from recon import logs
+from recon import logs, photos
 from recon import mcap_reader as mr
 
 if TYPE_CHECKING:
@@ -193,6 +193,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
 
 def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
     """How many image messages ingest will read (index only; for progress bars)."""
+    if photos.is_photo_input(paths):
+        return len(photos.list_photos(paths))
     return sum(s.n_images for p in paths for s in plan_sources(logs.read_index(p), cfg))
 
 
