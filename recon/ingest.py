@@ -41,7 +41,7 @@ from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam
-from recon import frame_geo, logs, photos
+from recon import frame_geo, gnss_priors, logs, photos
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
@@ -183,6 +183,7 @@ class _AgentData:
     planned: mr.PathMsg | None = None  # the latest plan
     imu: list[mr.ImuMsg] = field(default_factory=list)
     ranges: list[mr.RangeMsg] = field(default_factory=list)
+    gnss: list[mr.GnssMsg] = field(default_factory=list)
     smoothed: PoseTrack | None = None  # the smoother's whole flight, when it ran
 
 
@@ -249,6 +250,7 @@ def ingest(
             extrinsics[ad.source.agent] = _extrinsic(ad, tree, cfg, warn)
         agents.extend(data.values())
 
+    site_md = _gnss_poses(agents, site_md, cfg, warn)
     with_pose = [a for a in agents if a.poses or a.pose_transforms]
     has_priors = bool(with_pose)
     if not has_priors:
@@ -318,10 +320,42 @@ def ingest(
         "site": site is not None,
         "structure_model": structure is not None,
         "mission_start_ns": t0_ns,
+        # GNSS fixes carry no attitude: SfM registers such cameras from the images (positions-only priors).
+        "positions_only": any(a.gnss for a in agents),
         "time_offset_s": cfg.time_offset_s,
     }
     # ROS drivers publish CameraInfo with every image: say each problem once.
     return IngestOutput(frames, has_priors, report, list(dict.fromkeys(warnings)), inputs)
+
+
+def _gnss_poses(
+    agents: Sequence[_AgentData], site_md: dict | None, cfg: IngestConfig, warn: Callable[[str], None]
+) -> dict | None:
+    """Agents whose pose topic is a NavSatFix: their fixes become site-frame pose records (recon.gnss_priors),
+    in the log's georeference, else one at the first fix (then recorded as the run's site record)."""
+    with_fixes = [a for a in agents if a.gnss]
+    for a in with_fixes:
+        n_bad = len(a.gnss) - len(gnss_priors.usable(a.gnss))
+        if n_bad:
+            warn(f"{a.source.log}: {a.source.pose_topic}: {n_bad} of {len(a.gnss)} fixes NO_FIX, ignored")
+    good = [f for a in with_fixes for f in gnss_priors.usable(a.gnss)]
+    if not good:
+        return site_md
+    geo_doc = (site_md or {}).get("georeference")
+    if geo_doc:
+        geo = lc.Georeference(**geo_doc)
+    else:
+        geo = gnss_priors.origin(good)
+        site_md = {
+            **(site_md or {"present": True, "anchors_m": {}, "anchor_names": {}, "frame": lc.SITE_FRAME}),
+            "source": str(with_fixes[0].source.log),
+            "georeference": geo.__dict__.copy(),
+            "georeference_from": "the first GNSS fix; site frame = local ENU there",
+        }
+    p = cfg.photos
+    for a in with_fixes:
+        a.poses = gnss_priors.pose_messages(a.gnss, geo, p.gps_sigma_horizontal_m, p.gps_sigma_vertical_m)
+    return site_md
 
 
 def _log_sources(agents: Sequence[_AgentData], frame_of: dict[str, str]) -> dict[str, dict[str, Any]]:
@@ -498,6 +532,9 @@ def _read_log(
             elif isinstance(m, mr.RangeMsg):
                 for ad in by_range.get(m.topic, ()):
                     ad.ranges.append(m)
+            elif isinstance(m, mr.GnssMsg):
+                for ad in by_pose.get(m.topic, ()):
+                    ad.gnss.append(m)
         rr = log.read_report
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
         dfs: list[dict[str, Any]] = []

@@ -498,6 +498,7 @@ def ingest_photos(
         "rtk_sigma": n_rtk,
         "gimbal": n_gimbal,
         "rotation_priors": "gimbal, unverified" if n_gimbal else "none",
+        "positions_only": True,
         "cameras": dict(cameras),
         "focal_from_exif": sum(f.K is not None for f in frames),
         "has_priors": has_priors,

@@ -223,11 +223,12 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     cfg = ctx.cfg.sfm
     if not has_priors:
         cfg = dataclasses.replace(cfg, use_prior_position=False, align_without_priors=False)
-    if ctx.stage_report("ingest").get("input") == "photos":
-        # EXIF focal lengths are nominal and the gimbal attitudes unverified: refine the intrinsics and
-        # register from the images, with the GPS as (robust) position priors only.
-        mapper = "incremental" if cfg.mapper == "prior_poses" else cfg.mapper
-        cfg = dataclasses.replace(cfg, mapper=mapper, refine_intrinsics=True)
+    ingest_rep = ctx.stage_report("ingest")
+    if ingest_rep.get("positions_only") and cfg.mapper == "prior_poses":
+        # GPS / GNSS priors without a verified attitude: register from the images, positions as priors.
+        cfg = dataclasses.replace(cfg, mapper="incremental")
+    if ingest_rep.get("input") == "photos":
+        cfg = dataclasses.replace(cfg, refine_intrinsics=True)  # EXIF focal lengths are nominal
     image_dir = layout.enhanced_dir if ctx.cfg.enhance.enabled else layout.images_dir
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)

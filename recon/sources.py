@@ -126,7 +126,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
 
     if cfg.pose_topics:
         poses = [index.channels[t] for t in cfg.pose_topics if t in index.channels]
-        bad = [c for c in poses if c.kind not in (mr.KIND_POSE, mr.KIND_TRANSFORM)]
+        bad = [c for c in poses if c.kind not in (mr.KIND_POSE, mr.KIND_TRANSFORM, mr.KIND_GNSS)]
         if bad:
             raise InputFileError(f"{path}: topic {bad[0].topic} carries {bad[0].schema_name}, not poses")
     else:
@@ -137,6 +137,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
             for c in index.of_kind(mr.KIND_TRANSFORM)
             if namespace(c.topic) and c.topic == f"/{namespace(c.topic)}{lc.SUFFIX_TF}"
         ]
+        # GNSS fixes (sensor_msgs/NavSatFix) give position priors where nothing better is logged.
+        poses += [c for c in index.of_kind(mr.KIND_GNSS) if not is_truth(c.topic)]
     poses = [c for c in poses if c.count > 0]
     if cfg.calibration_topics:
         calibs = [index.channels[t] for t in cfg.calibration_topics if t in index.channels]

@@ -84,3 +84,55 @@ def test_not_a_bag(tmp_path: Path) -> None:
     junk.write_bytes(b"not a bag at all\n" * 10)
     with pytest.raises(InputFileError, match=r"junk\.bag: not a readable ROS 1 bag"):
         logs.read_index(junk)
+
+
+def _fix(t_ns: int, lat: float, lon: float, alt: float, status: int, var: float | None) -> dict:
+    cov = [0.0] * 9 if var is None else [var, 0, 0, 0, var, 0, 0, 0, 4 * var]
+    return {
+        "header": {"stamp": {"sec": t_ns // 10**9, "nanosec": t_ns % 10**9}, "frame_id": "gps"},
+        "status": {"status": status, "service": 1},
+        "latitude": lat, "longitude": lon, "altitude": alt,
+        "position_covariance": cov, "position_covariance_type": 0 if var is None else 2,
+    }  # fmt: skip
+
+
+def test_navsatfix_priors(tmp_path: Path) -> None:
+    """A bag with images and NavSatFix only: the fixes are the priors (their covariance, ENU at the first
+    usable fix), NO_FIX fixes are ignored and counted, the run is georeferenced and positions-only."""
+    from aerial_common import logcontract as lc
+    from aerial_common.geodesy import site_to_wgs84
+    from recon.frame_geo import georeference
+    from recon.rosbag_writer import write_bag
+    from tests.test_ingest import noise_jpeg
+
+    rng = np.random.default_rng(11)
+    t0 = 1_700_000_000_000_000_000
+    geo = lc.Georeference(60.0, 25.0, 30.0, 90.0)
+    # Flying east at 2 m/s, 10 m up; fixes at 10 Hz, the first two NO_FIX (and far off).
+    msgs = []
+    for k in range(40):
+        t = t0 + k * 100_000_000
+        lat, lon, h = site_to_wgs84([[0.2 * k, 0.0, 10.0]], geo)[0]
+        status = -1 if k < 2 else 0
+        msgs.append(
+            ("/gps/fix", t, "sensor_msgs/msg/NavSatFix", _fix(t, lat + 0.01 * (k < 2), lon, h, status, 0.25))
+        )
+    for i in range(3):
+        t = t0 + (5 + 10 * i) * 100_000_000 + 50_000_000
+        data = noise_jpeg(rng)
+        hdr = {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "camera"}
+        msgs.append(("/camera/image/compressed", t, "sensor_msgs/msg/CompressedImage",
+                     {"header": hdr, "format": "jpeg", "data": data}))  # fmt: skip
+    msgs.sort(key=lambda m: m[1])
+    bag = write_bag(msgs, tmp_path / "gnss_bag", "mcap")
+    layout = RunLayout(tmp_path / "run")
+    out = ingest([bag], layout, IngestConfig())
+    assert any("/gps/fix: 2 of 40 fixes NO_FIX, ignored" in w for w in out.warnings)
+    assert out.has_priors and out.report["positions_only"] and len(out.frames) == 3
+    g = georeference(layout)
+    first = site_to_wgs84([[0.4, 0.0, 10.0]], geo)[0]  # the first usable fix is the origin
+    assert (g.latitude_deg, g.longitude_deg, g.height_m) == pytest.approx(tuple(first), abs=1e-9)
+    for i, f in enumerate(out.frames):
+        x = 0.2 * (5 + 10 * i + 0.5) - 0.4  # interpolated between the fixes, relative to the origin
+        np.testing.assert_allclose(f.centre_prior_m, [x, 0.0, 0.0], atol=1e-3)
+        np.testing.assert_allclose(np.diag(f.position_cov_prior), [0.25, 0.25, 1.0], atol=1e-9)
