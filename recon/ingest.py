@@ -35,11 +35,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam
+from recon import frame_geo, gnss_priors, logs, photos
 from recon import mcap_reader as mr
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
@@ -85,6 +87,9 @@ class IngestConfig:
     read_ground_truth: bool = spec(True, doc="read /truth/* of simulated logs into ingest/truth.json")
     smoother: SmootherConfig = spec(
         default_factory=SmootherConfig, doc="recon.smoother: the pose priors re-estimated from IMU + UWB"
+    )
+    photos: photos.PhotoConfig = spec(
+        default_factory=photos.PhotoConfig, doc="recon.photos: photo folders (EXIF / XMP GPS priors)"
     )
 
     def validate(self) -> None:
@@ -136,7 +141,7 @@ class IngestOutput:
 def describe_inputs(paths: Sequence[Path]) -> list[InputLog]:
     out = []
     for p in paths:
-        idx = mr.read_index(p)
+        idx = logs.read_index(p)
         out.append(InputLog(str(Path(p).resolve()), idx.size_bytes, idx.fingerprint))
     dup = {i.fingerprint for i in out if sum(j.fingerprint == i.fingerprint for j in out) > 1}
     if dup:
@@ -150,8 +155,10 @@ def check_inputs(paths: Sequence[Path], cfg: IngestConfig) -> list[InputLog]:
     readable, none given twice, each with an image topic, every named topic in some log."""
     if not paths:
         raise InputFileError("no input logs given")
+    if photos.is_photo_input(paths):
+        return photos.describe_photos(paths)
     inputs = describe_inputs(paths)
-    indexes = [mr.read_index(p) for p in paths]
+    indexes = [logs.read_index(p) for p in paths]
     for ix in indexes:
         plan_sources(ix, cfg)
     named = set(cfg.image_topics) | set(cfg.pose_topics) | set(cfg.calibration_topics)
@@ -176,6 +183,7 @@ class _AgentData:
     planned: mr.PathMsg | None = None  # the latest plan
     imu: list[mr.ImuMsg] = field(default_factory=list)
     ranges: list[mr.RangeMsg] = field(default_factory=list)
+    gnss: list[mr.GnssMsg] = field(default_factory=list)
     smoothed: PoseTrack | None = None  # the smoother's whole flight, when it ran
 
 
@@ -214,7 +222,9 @@ def ingest(
     advance = advance or (lambda n: None)
     paths = [Path(p) for p in log_paths]
     inputs = check_inputs(paths, cfg)
-    indexes = [mr.read_index(p) for p in paths]
+    if photos.is_photo_input(paths):
+        return _ingest_photos(paths, layout, cfg, advance, inputs)
+    indexes = [logs.read_index(p) for p in paths]
     plans = _resolve_agent_names([plan_sources(ix, cfg) for ix in indexes], warn)
 
     site, site_md = _site(indexes, warn)
@@ -242,6 +252,7 @@ def ingest(
             extrinsics[ad.source.agent] = _extrinsic(ad, tree, cfg, warn if posed else lambda _: None)
         agents.extend(data.values())
 
+    site_md = _gnss_poses(agents, site_md, cfg, warn)
     with_pose = [a for a in agents if a.poses or a.pose_transforms]
     has_priors = bool(with_pose)
     if not has_priors:
@@ -300,6 +311,7 @@ def ingest(
         )
     _publish(layout, tmp, frames, site_md, structure, truth_poses if has_truth else None, defects)
     layout.write_json(layout.trajectories_json, trajectories_doc(tracks, t0_ns))
+    frame_geo.write_sources(layout, _log_sources(agents, {f.image_path: f.frame_id for f in frames}))
     report = {
         "logs": log_reports,
         "agents": agent_reports,
@@ -310,10 +322,74 @@ def ingest(
         "site": site is not None,
         "structure_model": structure is not None,
         "mission_start_ns": t0_ns,
+        # GNSS fixes carry no attitude: SfM registers such cameras from the images (positions-only priors).
+        "positions_only": any(a.gnss for a in agents),
         "time_offset_s": cfg.time_offset_s,
     }
     # ROS drivers publish CameraInfo with every image: say each problem once.
     return IngestOutput(frames, has_priors, report, list(dict.fromkeys(warnings)), inputs)
+
+
+def _gnss_poses(
+    agents: Sequence[_AgentData], site_md: dict | None, cfg: IngestConfig, warn: Callable[[str], None]
+) -> dict | None:
+    """Agents whose pose topic is a NavSatFix: their fixes become site-frame pose records (recon.gnss_priors),
+    in the log's georeference, else one at the first fix (then recorded as the run's site record)."""
+    with_fixes = [a for a in agents if a.gnss]
+    for a in with_fixes:
+        n_bad = len(a.gnss) - len(gnss_priors.usable(a.gnss))
+        if n_bad:
+            warn(f"{a.source.log}: {a.source.pose_topic}: {n_bad} of {len(a.gnss)} fixes NO_FIX, ignored")
+    good = [f for a in with_fixes for f in gnss_priors.usable(a.gnss)]
+    if not good:
+        return site_md
+    geo_doc = (site_md or {}).get("georeference")
+    if geo_doc:
+        geo = lc.Georeference(**geo_doc)
+    else:
+        geo = gnss_priors.origin(good)
+        site_md = {
+            **(site_md or {"present": True, "anchors_m": {}, "anchor_names": {}, "frame": lc.SITE_FRAME}),
+            "source": str(with_fixes[0].source.log),
+            "georeference": geo.__dict__.copy(),
+            "georeference_from": "the first GNSS fix; site frame = local ENU there",
+        }
+    p = cfg.photos
+    for a in with_fixes:
+        a.poses = gnss_priors.pose_messages(a.gnss, geo, p.gps_sigma_horizontal_m, p.gps_sigma_vertical_m)
+    return site_md
+
+
+def _log_sources(agents: Sequence[_AgentData], frame_of: dict[str, str]) -> dict[str, dict[str, Any]]:
+    """frame id -> where its image came from: the log, the topic and the image stamp (ns)."""
+    out = {}
+    for ad in agents:
+        for im in ad.images:
+            if im.rel_path in frame_of:
+                src = f"{ad.source.log.name}:{ad.source.image_topic}@{im.stamp_ns}"
+                out[frame_of[im.rel_path]] = {"source": src, "position_prior": True}
+    return out
+
+
+def _ingest_photos(
+    paths: Sequence[Path], layout: RunLayout, cfg: IngestConfig, advance: Advance, inputs: list[InputLog]
+) -> IngestOutput:
+    """A photo folder (recon.photos): the frames, the georeference as the site record, their sources."""
+    out = photos.ingest_photos(paths, layout, cfg.photos, advance)
+    _publish(layout, layout.images_tmp_dir, out.frames, out.site, None, None, [])
+    tracks = []
+    for agent in dict.fromkeys(f.agent for f in out.frames):
+        own = [f for f in out.frames if f.agent == agent and out.sources[f.frame_id]["position_prior"]]
+        if not own:
+            tracks.append(AgentTrajectory(agent, None, None, None, None))
+            continue
+        t = np.array([round(f.t_s * 1e9) for f in own], dtype=np.int64)
+        pos = np.array([f.centre_prior_m for f in own]).reshape(-1, 3)
+        quat = Rotation.from_matrix([f.world_from_cam_prior[:3, :3] for f in own]).as_quat().reshape(-1, 4)
+        tracks.append(AgentTrajectory(agent, t, pos, quat, None))
+    layout.write_json(layout.trajectories_json, trajectories_doc(tracks, 0))
+    frame_geo.write_sources(layout, out.sources)
+    return IngestOutput(out.frames, out.has_priors, out.report, out.warnings, inputs)
 
 
 def _publish(
@@ -413,7 +489,7 @@ def _read_log(
     topics |= set(by_imu) | set(by_range)
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
-    with mr.McapLog(path) as log:
+    with logs.open_log(path) as log:
         for m in log.messages(sorted(topics)):
             if m.topic in data:
                 ad = data[m.topic]
@@ -458,6 +534,9 @@ def _read_log(
             elif isinstance(m, mr.RangeMsg):
                 for ad in by_range.get(m.topic, ()):
                     ad.ranges.append(m)
+            elif isinstance(m, mr.GnssMsg):
+                for ad in by_pose.get(m.topic, ()):
+                    ad.gnss.append(m)
         rr = log.read_report
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
         dfs: list[dict[str, Any]] = []
@@ -711,7 +790,7 @@ class LogDescription:
 
 
 def describe_log(path: Path, cfg: IngestConfig) -> LogDescription:
-    index = mr.read_index(path)
+    index = logs.read_index(path)
     try:
         sources = plan_sources(index, cfg)
         problem = ""

@@ -190,10 +190,13 @@ def stage_keyframes(ctx: _Context) -> dict[str, Any]:
     """ingest/frames.json -> keyframes/frames.json (status keyframe / not_keyframe / rejected_blur)."""
     frames = read_frames_json(ctx.layout.ingest_frames)
     has_priors = bool(ctx.stage_report("ingest").get("has_priors"))
+    photos = ctx.stage_report("ingest").get("input") == "photos"
     decode = _decode_grey(ctx.layout)
     ctx.progress.begin("keyframes", "selecting keyframes", None)
     try:
-        if has_priors:
+        if photos:  # every photo of a folder was taken on purpose: all go to SfM
+            out, summary = _stride_keyframes(frames, 1)
+        elif has_priors:
 
             def counted(frame: FrameRecord) -> np.ndarray:
                 ctx.progress.advance(1)
@@ -269,6 +272,12 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     cfg = ctx.cfg.sfm
     if not has_priors:
         cfg = dataclasses.replace(cfg, use_prior_position=False, align_without_priors=False)
+    ingest_rep = ctx.stage_report("ingest")
+    if ingest_rep.get("positions_only") and cfg.mapper == "prior_poses":
+        # GPS / GNSS priors without a verified attitude: register from the images, positions as priors.
+        cfg = dataclasses.replace(cfg, mapper="incremental")
+    if ingest_rep.get("input") == "photos":
+        cfg = dataclasses.replace(cfg, refine_intrinsics=True)  # EXIF focal lengths are nominal
     image_dir = layout.enhanced_dir if ctx.cfg.enhance.enabled else layout.images_dir
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)

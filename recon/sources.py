@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
+from recon import logs, photos
 from recon import mcap_reader as mr
 
 if TYPE_CHECKING:
@@ -125,7 +126,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
 
     if cfg.pose_topics:
         poses = [index.channels[t] for t in cfg.pose_topics if t in index.channels]
-        bad = [c for c in poses if c.kind not in (mr.KIND_POSE, mr.KIND_TRANSFORM)]
+        bad = [c for c in poses if c.kind not in (mr.KIND_POSE, mr.KIND_TRANSFORM, mr.KIND_GNSS)]
         if bad:
             raise InputFileError(f"{path}: topic {bad[0].topic} carries {bad[0].schema_name}, not poses")
     else:
@@ -136,6 +137,8 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
             for c in index.of_kind(mr.KIND_TRANSFORM)
             if namespace(c.topic) and c.topic == f"/{namespace(c.topic)}{lc.SUFFIX_TF}"
         ]
+        # GNSS fixes (sensor_msgs/NavSatFix) give position priors where nothing better is logged.
+        poses += [c for c in index.of_kind(mr.KIND_GNSS) if not is_truth(c.topic)]
     poses = [c for c in poses if c.count > 0]
     if cfg.calibration_topics:
         calibs = [index.channels[t] for t in cfg.calibration_topics if t in index.channels]
@@ -192,7 +195,9 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
 
 def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
     """How many image messages ingest will read (index only; for progress bars)."""
-    return sum(s.n_images for p in paths for s in plan_sources(mr.read_index(p), cfg))
+    if photos.is_photo_input(paths):
+        return len(photos.list_photos(paths))
+    return sum(s.n_images for p in paths for s in plan_sources(logs.read_index(p), cfg))
 
 
 def static_topics(index: mr.LogIndex) -> list[str]:
