@@ -17,8 +17,9 @@ Steps (each timed in the report):
 
 Resuming: the workspace records a key (sparse model files, registered views, view and depth settings,
 backend); on a mismatch it is rebuilt from scratch, otherwise maps already written (atomically) are
-kept, so a killed stage resumes map by map. The fused cloud and meshes are removed first on every run:
-nothing from an earlier run survives next to a new report.
+kept, so a killed stage resumes map by map (the temporaries a kill left behind are removed first);
+`fresh` (`--from dense`) rebuilds the workspace whatever its key. The fused cloud and meshes are removed
+first on every run: nothing from an earlier run survives next to a new report.
 
 Bad input never raises: no model, fewer than 2 views, views without neighbours, an empty fusion (the
 mesher is then not called), an empty mesh — each is a warning in the returned list and the report says
@@ -171,6 +172,17 @@ def prepare_workspace(model_dir: Path, image_dir: Path, workspace: Path, key: st
     return False
 
 
+def remove_stale_temporaries(workspace: Path) -> int:
+    """Delete the maps' temporary files (`.<map>.<pid>.tmp`, see recon.depth) a killed stage left in the
+    workspace; returns how many. Only this stage writes there, and it calls this before its workers start."""
+    n = 0
+    for sub in ("depth_maps", "normal_maps"):
+        for p in (Path(workspace) / "stereo" / sub).rglob(".*.tmp"):  # image names may hold folders
+            p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
 def _write_cfg(path: Path, lines: Iterable[str]) -> None:
     atomic_write_text(path, "".join(f"{line}\n" for line in lines))
 
@@ -320,8 +332,10 @@ def run_dense(
     frames: list[FrameRecord],
     cfg: DenseConfig,
     advance: Callable[[int], None] | None = None,
+    fresh: bool = False,
 ) -> tuple[dict[str, Any], list[str]]:
-    """The dense stage body (see the module docstring): returns (report, warnings)."""
+    """The dense stage body (see the module docstring): returns (report, warnings). `fresh`: rebuild the
+    workspace and recompute every map even where the key matches (`recon run --from dense`)."""
     step = advance or (lambda n: None)
     warnings: list[str] = []
     backend = resolve_backend(cfg.backend)  # a UserError before anything is touched
@@ -359,8 +373,11 @@ def run_dense(
 
     t0 = time.perf_counter()
     key = _workspace_key(layout, cfg, backend, registered)
+    if fresh:
+        _key_path(layout.dense_workspace).unlink(missing_ok=True)  # no key: prepare_workspace rebuilds
     resumed = prepare_workspace(layout.model_dir, layout.images_dir, layout.dense_workspace, key)
     ws = layout.dense_workspace
+    report["stale_temporaries_removed"] = remove_stale_temporaries(ws)
     timings["workspace"] = time.perf_counter() - t0
     report["workspace_resumed"] = resumed
 

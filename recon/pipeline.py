@@ -103,6 +103,7 @@ class _Context:
     logs: list[Path]
     progress: Progress
     warnings: list[str] = field(default_factory=list)
+    redo: bool = False  # the stage runs because of --from (at or after it): nothing of it is resumed
 
     def stage_report(self, stage: str) -> dict[str, Any]:
         rep = self.layout.read_stage_report(stage)
@@ -277,7 +278,7 @@ def stage_dense(ctx: _Context) -> dict[str, Any]:
     frames = read_frames_json(ctx.layout.sfm_frames)
     ctx.progress.begin("dense", "depth maps, fusion, mesh", planned_steps(frames))
     try:
-        report, warnings = run_dense(ctx.layout, frames, ctx.cfg.dense, ctx.progress.advance)
+        report, warnings = run_dense(ctx.layout, frames, ctx.cfg.dense, ctx.progress.advance, fresh=ctx.redo)
     finally:
         ctx.progress.end()
     ctx.warnings.extend(warnings)
@@ -340,6 +341,7 @@ def run(
         for later in STAGES[i:]:
             layout.invalidate(later)
         ctx.warnings = []
+        ctx.redo = i >= first_forced
         t0 = time.perf_counter()
         body = fn(ctx)
         report = {

@@ -161,6 +161,29 @@ def test_dense_stage_reconstructs_the_true_surface(world) -> None:
     assert not third["workspace_resumed"] and third["depth_maps"]["written"] == 8
 
 
+def test_fresh_recomputes_and_stale_temporaries_go(world) -> None:
+    """`fresh` (`recon run --from dense`) recomputes every map although the key matches; the 0-byte
+    temporaries a killed stage leaves beside the maps are removed by the next run."""
+    cfg = dataclasses.replace(FAST, mesh=dataclasses.replace(FAST.mesh, min_points=10**8))  # no mesh needed
+    layout, frames = _run_dir(world, "fresh", keep=[0, 1, 2, 3])
+    first, _ = run_dense(layout, frames, cfg)
+    assert first["depth_maps"]["written"] == 4
+    maps = layout.dense_workspace / "stereo" / "depth_maps"
+    done = next(maps.rglob("*.geometric.bin"))  # under the image name's folders
+    killed = [done.with_name(f".{done.name}.4242.tmp"),
+              layout.dense_workspace / "stereo" / "normal_maps" / ".x.geometric.bin.4243.tmp"]  # fmt: skip
+    for p in killed:
+        p.write_bytes(b"")
+    resumed, _ = run_dense(layout, frames, cfg)
+    assert resumed["depth_maps"] == {**first["depth_maps"], "written": 0, "resumed": 4}
+    assert resumed["stale_temporaries_removed"] == 2 and not any(p.exists() for p in killed)
+    redone, _ = run_dense(layout, frames, cfg, fresh=True)
+    assert not redone["workspace_resumed"]
+    assert redone["depth_maps"]["written"] == 4 and redone["depth_maps"]["resumed"] == 0
+    assert redone["fused_points"] == first["fused_points"]
+    assert not list(layout.root.rglob("*.tmp"))
+
+
 def test_process_pool_writes_the_same_maps(world) -> None:
     """Both passes through one pool of 2 spawned workers give the maps of the in-process run."""
     cfg = dataclasses.replace(FAST, mesh=dataclasses.replace(FAST.mesh, min_points=10**8))  # no mesh needed

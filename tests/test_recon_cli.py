@@ -249,6 +249,28 @@ def test_changed_setting_reruns_only_what_it_affects(
     assert r.exit_code == 0 and "ingest, keyframes already done" in r.output
 
 
+def test_from_dense_asks_the_dense_stage_to_recompute(
+    noise_log: Path, fast_config: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """`--from dense` redoes the depth maps (docs/run-layout.md): the stage is called with fresh=True; a
+    plain resume after a kill is not (its maps are kept)."""
+    out = tmp_path / "run"
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    calls: list[bool] = []
+    original = pipeline.run_dense
+
+    def recording(*args, fresh: bool = False, **kwargs):
+        calls.append(fresh)
+        return original(*args, fresh=fresh, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_dense", recording)
+    assert recon("run", noise_log, "-o", out, "--config", fast_config, "--from", "dense").exit_code == 0
+    assert calls == [True]
+    RunLayout(out).invalidate("dense")  # as a killed dense stage leaves it: no report
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert calls == [True, False]
+
+
 # --------------------------------------------------------------------------- bad input
 
 
