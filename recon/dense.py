@@ -346,6 +346,7 @@ def run_dense(
         "enabled": cfg.enabled,
         "backend": backend,
         "views": 0,
+        "views_with_depth": 0,
         "depth_maps": {"written": 0, "resumed": 0, "no_neighbours": 0, "no_depth_range": 0},
         "fused_points": 0,
         "mesh_faces": 0,
@@ -394,6 +395,7 @@ def run_dense(
     report["views"] = len(views)
     report["pairs"] = sel.pairs()
     report["neighbour_fallback"] = len(sel.fallback)
+    report["neighbour_wide"] = len(sel.wide)
     maps = report["depth_maps"]
     maps["no_neighbours"] = len(sel.no_neighbours)
     maps["no_depth_range"] = len(sel.no_depth_range)
@@ -434,6 +436,7 @@ def run_dense(
     with_maps = [n for n in sorted(sel.neighbours) if depth_mod.depth_map_path(ws, n, "geometric").is_file()]
     if backend == "cuda":
         maps["written"] = len(with_maps)
+    report["views_with_depth"] = len(with_maps)  # of report["views"]: the registered views in the model
     valid = [s.valid_fraction for s in geo_stats if not s.skipped]
     report["valid_fraction"] = _stats(valid)
     _write_cfg(ws / "stereo" / "fusion.cfg", with_maps)

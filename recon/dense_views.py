@@ -13,7 +13,11 @@ exp(-(θ - θ0)² / (2σ²)) with σ = σ_below under θ0 and σ_above over it. 
   depth on its optical axis) at most `max_triangulation_deg`: an inspection view sees the structure near
   and the terrain far, and a baseline chosen for the far points alone is far too wide for the structure
   (the images too different, the disparity search too wide) — worse, a white structure has hardly any
-  sparse points, so only the near depth speaks for it;
+  sparse points, so only the near depth speaks for it. A view with no neighbour under it (a flight
+  with frames sparser than the sample's: one every 3 m at 7 m is ~24° at the structure) takes the ones
+  under `wide_max_triangulation_deg` instead, still best-scored (the narrowest first); SGBM on such a
+  rectified pair matches fewer pixels, each more precisely (synthetic textured tower, one pair: 10°
+  0.26 % median depth error on 84 % of the tower's pixels, 20° 0.18 % on 68 %, 30° 0.15 % on 49 %);
 - the optical axes within `max_view_angle_deg`, and the baseline at least `min_baseline_axis_deg` from
   either optical axis (rectification turns each image plane parallel to the baseline).
 A view that shares too few sparse points with every candidate falls back to the same angle gates at one
@@ -63,6 +67,14 @@ class ViewSelectionConfig:
         doc="triangulation angle at the nearest surface (nearest shared point, and the view's near depth "
         "on its axis) at most: larger, the images look too different for block matching and the "
         "disparity search gets wide",
+    )
+    wide_max_triangulation_deg: float = spec(
+        40.0,
+        lo=1.0,
+        hi=90.0,
+        doc="a view with no neighbour under max_triangulation_deg takes its neighbours under this instead "
+        "(equal to it: off): a flight with a frame every 3 m at 7 m from the structure has none closer "
+        "than ~24°, and SGBM on the rectified pair still measures there (fewer pixels, each more precise)",
     )
     best_triangulation_deg: float = spec(6.0, lo=0.5, hi=45.0, doc="θ0 of the score (MVSNet: 5)")
     sigma_below_deg: float = spec(1.5, lo=0.1, hi=45.0, doc="score width under θ0 (MVSNet: 1)")
@@ -119,6 +131,8 @@ class ViewSelectionConfig:
     def validate(self) -> None:
         if self.min_triangulation_deg >= self.max_triangulation_deg:
             raise ValueError("min_triangulation_deg must be below max_triangulation_deg")
+        if self.wide_max_triangulation_deg < self.max_triangulation_deg:
+            raise ValueError("wide_max_triangulation_deg must be at least max_triangulation_deg")
         if self.min_triangulation_deg >= self.far_max_triangulation_deg:
             raise ValueError("min_triangulation_deg must be below far_max_triangulation_deg")
         lo_hi = self.depth_percentiles
@@ -180,6 +194,7 @@ class Selection:
     no_neighbours: list[str]  # views with a depth range but no usable neighbour
     no_depth_range: list[str]  # views that see too few sparse points (and no fixed range configured)
     fallback: list[str]  # views whose neighbours came from the geometric fallback
+    wide: list[str] = field(default_factory=list)  # views that needed the wide nearest-surface gate
 
     def pairs(self) -> int:
         return sum(len(v) for v in self.neighbours.values())
@@ -256,7 +271,7 @@ def select_neighbours(
     points_m = np.asarray(points_m, dtype=float).reshape(-1, 3)
     neighbours: dict[str, list[Neighbour]] = {}
     ranges: dict[str, tuple[float, float]] = {}
-    no_nbr, no_range, fallback = [], [], []
+    no_nbr, no_range, fallback, wide = [], [], [], []
     sets = [np.unique(v.point_ids) for v in views]
     shared_counts = _covisibility(sets, len(points_m))
     in_roi = np.ones(len(points_m), bool)
@@ -283,20 +298,27 @@ def select_neighbours(
             centres = np.array([views[j].centre_m for j in gated])
             near_theta[gated] = _angle_deg(near_point - ref.centre_m, near_point[None, :] - centres)
         cands: list[Neighbour] = []
-        for j in gated:
-            if shared_counts[i, j] < cfg.min_shared_points:
-                continue
-            shared = np.intersect1d(sets[i], sets[j], assume_unique=True)
-            p = points_m[shared]
-            theta = _angle_deg(p - ref.centre_m, p - views[j].centre_m)
-            med = float(np.median(theta))
-            near = max(float(np.max(theta)), float(near_theta[j]))
-            if med >= cfg.min_triangulation_deg and near <= cfg.max_triangulation_deg:
-                cands.append(Neighbour(views[j].name, _score(theta, cfg), med, int(shared.size)))
-        if not cands:
-            cands = _fallback(ref, [views[j] for j in gated], rng, cfg)
+        # The preferred nearest-surface gate first; only a view with no neighbour under it (frames
+        # sparser than ~20° at the structure) tries the wide one, so denser flights select as before.
+        for max_tri in dict.fromkeys((cfg.max_triangulation_deg, cfg.wide_max_triangulation_deg)):
+            for j in gated:
+                if shared_counts[i, j] < cfg.min_shared_points:
+                    continue
+                shared = np.intersect1d(sets[i], sets[j], assume_unique=True)
+                p = points_m[shared]
+                theta = _angle_deg(p - ref.centre_m, p - views[j].centre_m)
+                med = float(np.median(theta))
+                near = max(float(np.max(theta)), float(near_theta[j]))
+                if med >= cfg.min_triangulation_deg and near <= max_tri:
+                    cands.append(Neighbour(views[j].name, _score(theta, cfg), med, int(shared.size)))
+            if not cands:
+                cands = _fallback(ref, [views[j] for j in gated], rng, cfg, max_tri)
+                if cands:
+                    fallback.append(ref.name)
             if cands:
-                fallback.append(ref.name)
+                if max_tri > cfg.max_triangulation_deg:
+                    wide.append(ref.name)
+                break
         if not cands:
             no_nbr.append(ref.name)
             continue
@@ -305,7 +327,7 @@ def select_neighbours(
         if cfg.far_neighbors > 0:
             chosen += _far(i, views, points_m, sets, shared_counts, gated, chosen, in_roi, cfg)
         neighbours[ref.name] = chosen
-    return Selection(neighbours, ranges, no_nbr, no_range, fallback)
+    return Selection(neighbours, ranges, no_nbr, no_range, fallback, wide)
 
 
 def _far(
@@ -369,16 +391,16 @@ def _far(
 
 
 def _fallback(
-    ref: View, others: Sequence[View], rng: tuple[float, float], cfg: ViewSelectionConfig
+    ref: View, others: Sequence[View], rng: tuple[float, float], cfg: ViewSelectionConfig, max_tri: float
 ) -> list[Neighbour]:
     """Angle gates at one scene point on the reference's optical axis (geometric mean depth of its
     range, which for a range from sparse points sits near their median) that must project inside the
-    neighbour's image."""
+    neighbour's image; `max_tri` is the nearest-surface gate in force."""
     point = ref.centre_m + ref.axis * math.sqrt(rng[0] * rng[1])
     out = []
     for o in others:
         theta = float(_angle_deg(point - ref.centre_m, point - o.centre_m))
-        if not cfg.min_triangulation_deg <= theta <= cfg.max_triangulation_deg:
+        if not cfg.min_triangulation_deg <= theta <= max_tri:
             continue
         uv, z = o.project(point[None, :])
         if not (z[0] > 0 and 0 <= uv[0, 0] < o.width and 0 <= uv[0, 1] < o.height):

@@ -184,6 +184,39 @@ def test_fresh_recomputes_and_stale_temporaries_go(world) -> None:
     assert not list(layout.root.rglob("*.tmp"))
 
 
+@pytest.fixture(scope="module")
+def wide_world(world, tmp_path_factory: pytest.TempPathFactory):
+    """Four views 28° apart around the same tower (~33° at its surface): a contour flown with a frame
+    every ~3 m, where no pair passes the preferred 20° gate."""
+    root = tmp_path_factory.mktemp("dense_wide")
+    rng = np.random.default_rng(6)
+    scene = world[1]
+    poses = helix_poses(14, turns=1.0, z0_m=1.8, z1_m=2.2)[:4]
+    ds = render_dataset(root / "images", rng, width=W, height=H, poses=poses, scene=scene)
+    pts, obs = _true_points(scene, ds)
+    return root, scene, ds, pts, obs
+
+
+def test_sparse_views_all_get_depth_maps_on_the_surface(wide_world) -> None:
+    import open3d as o3d
+
+    _, scene, _, _, _ = wide_world
+    cfg = dataclasses.replace(FAST, mesh=dataclasses.replace(FAST.mesh, min_points=10**8))  # no mesh needed
+    strict = dataclasses.replace(cfg, views=ViewSelectionConfig(wide_max_triangulation_deg=20.0))
+    layout, frames = _run_dir(wide_world, "strict")
+    report, _ = run_dense(layout, frames, strict)
+    assert report["views_with_depth"] == 0 and report["depth_maps"]["no_neighbours"] == 4
+    layout, frames = _run_dir(wide_world, "wide")
+    report, warnings = run_dense(layout, frames, cfg)
+    assert report["views"] == 4 and report["views_with_depth"] == 4 and report["neighbour_wide"] == 4
+    assert report["valid_fraction"]["median"] > 0.2  # measured 0.32
+    assert not [w for w in warnings if "neighbour" in w]
+    xyz = np.asarray(o3d.io.read_point_cloud(str(layout.fused_ply)).points, dtype=np.float32)
+    dist = scene._raycaster.compute_distance(o3d.core.Tensor(xyz)).numpy()
+    assert xyz.shape[0] > 2000
+    assert np.median(dist) < 0.01 and np.mean(dist < 0.05) > 0.95
+
+
 def test_process_pool_writes_the_same_maps(world) -> None:
     """Both passes through one pool of 2 spawned workers give the maps of the in-process run."""
     cfg = dataclasses.replace(FAST, mesh=dataclasses.replace(FAST.mesh, min_points=10**8))  # no mesh needed

@@ -86,3 +86,59 @@ def test_far_config_is_validated() -> None:
 
     with pytest.raises(Exception, match="far_max_triangulation_deg"):
         from_dict({"min_triangulation_deg": 10.0, "far_max_triangulation_deg": 5.0}, ViewSelectionConfig)
+
+
+def _ring(step_deg: float, n: int) -> tuple[np.ndarray, list[View]]:
+    """A tower (sparse points on a 2 m cylinder) and n cameras on a circle 9 m from its axis (7 m from
+    the surface) looking at it, `step_deg` apart: the contour of an inspection flight. Each view
+    observes the points on its side of the tower."""
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 2 * np.pi, 3000)
+    pts = np.column_stack([2.0 * np.cos(a), 2.0 * np.sin(a), rng.uniform(-3, 3, a.size)])
+    views = []
+    for k in range(n):
+        b = np.radians(step_deg * k)
+        c = np.array([9.0 * np.cos(b), 9.0 * np.sin(b), 0.0])
+        facing = np.cos(a - b) > 0.3
+        views.append(_view(f"v{k:02d}", c, (0.0, 0.0, 0.0), np.nonzero(facing)[0]))
+    return pts, views
+
+
+def _surface_angle(views: list[View], a: str, b: str) -> float:
+    """Triangulation angle at the tower surface point facing view a."""
+    by = {v.name: v for v in views}
+    p = by[a].centre_m * (2.0 / 9.0)
+    return float(_angle_deg(p - by[a].centre_m, p - by[b].centre_m))
+
+
+def test_sparse_flight_views_take_wide_neighbours() -> None:
+    # 20° apart at 9 m from the axis: ~24° at the surface, past the preferred 20° gate for every pair.
+    pts, views = _ring(20.0, 8)
+    strict = ViewSelectionConfig(wide_max_triangulation_deg=20.0)
+    assert len(select_neighbours(views, pts, strict).no_neighbours) == len(views)
+    cfg = ViewSelectionConfig()
+    sel = select_neighbours(views, pts, cfg)
+    assert not sel.no_neighbours and sorted(sel.wide) == sorted(v.name for v in views)
+    for v in views:
+        nbrs = sel.neighbours[v.name]
+        # The nearest ring neighbours (one each side, one for the ends): the narrowest the flight has.
+        k = int(v.name[1:])
+        expected = {f"v{j:02d}" for j in (k - 1, k + 1) if 0 <= j < len(views)}
+        assert {n.name for n in nbrs} == expected, v.name
+        for n in nbrs:
+            assert 20.0 < _surface_angle(views, v.name, n.name) <= cfg.wide_max_triangulation_deg
+
+
+def test_dense_flights_select_as_without_the_wide_gate() -> None:
+    # 8° apart (~10° at the surface): the preferred gate holds, the wide one changes nothing.
+    pts, views = _ring(8.0, 10)
+    off = select_neighbours(views, pts, ViewSelectionConfig(wide_max_triangulation_deg=20.0))
+    sel = select_neighbours(views, pts, ViewSelectionConfig())
+    assert not sel.wide and sel.neighbours == off.neighbours and len(sel.neighbours) == len(views)
+
+
+def test_wide_gate_is_validated() -> None:
+    from aerial_common.config import from_dict
+
+    with pytest.raises(Exception, match="wide_max_triangulation_deg"):
+        from_dict({"wide_max_triangulation_deg": 15.0}, ViewSelectionConfig)

@@ -72,6 +72,32 @@ def test_pair_depth_matches_truth(scene, nbr: int, max_median: float) -> None:
     assert bad < 0.15
 
 
+@pytest.mark.parametrize("step_deg", [20.0, 30.0])
+def test_wide_angle_pair_depth_matches_truth(scene, step_deg: float) -> None:
+    """Neighbours 20° and 30° apart around the tower (24° and 36° at its surface, a frame every 2-3 m
+    of an inspection contour): the rectified pair still measures the tower, fewer pixels of it than a
+    narrow pair but as precisely (measured: 0.18 % / 0.15 % median error on 68 % / 49 % of the
+    tower's pixels, 2.7 % / 3.3 % of them off by over 5 %; at 10°: 0.26 % on 84 %, 1.5 %)."""
+    sc, K, _, _ = scene
+    grid = dm.map_grid(K, W, H, 1.0)
+    cx, cy = TOWER_XY_M
+    poses = []
+    for a in (0.0, np.radians(step_deg)):
+        eye = np.array([cx + 6.0 * np.cos(a), cy + 6.0 * np.sin(a), 2.5])
+        poses.append(look_at(eye, (cx, cy, 1.7)).matrix())
+    ref, nbr = (cv2.cvtColor(sc.render(T, K, W, H), cv2.COLOR_RGB2GRAY) for T in poses)
+    gt = true_depth(sc, poses[0], grid.map_K, W, H)
+    d, _ = dm.pair_depth(
+        ref, nbr, grid.image_K, grid.image_K, np.linalg.inv(poses[1]) @ poses[0], (3.0, 32.0),
+        DepthConfig(scale=1.0),
+    )  # fmt: skip
+    tower = (gt > 0) & (gt < 6.0)
+    med, _, bad = _rel_err(np.where(tower, d, 0.0), gt)
+    assert med < 0.004
+    assert np.mean(d[tower] > 0) > 0.4
+    assert bad < 0.06
+
+
 def test_half_scale_pairs_and_combination(scene) -> None:
     sc, K, poses, grey = scene
     cfg = DepthConfig(scale=0.5)
