@@ -108,6 +108,13 @@ def _rusage_mib() -> dict[str, float]:
     }
 
 
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and of its finished children (the stage's pool
+    workers end with the stage): on a shared machine the figure that wall time is not."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def prepare_run(run_dir: Path | None, fresh: bool) -> RunLayout:
     if run_dir is None:
         run_dir = ROOT / "runs" / "bench-dense"
@@ -145,11 +152,13 @@ def run_dense_stage(layout: RunLayout, num_views: int | None = None) -> dict[str
     frames, _ = lowest_views(read_frames_json(layout.sfm_frames), num_views)
     cfg = DenseConfig()
     t0 = time.perf_counter()
+    cpu0 = _cpu_s()
     with PeakMemory() as mem:
         report, warnings = run_dense(layout, frames, cfg)
     wall = time.perf_counter() - t0
     return {
         "wall_s": wall,
+        "cpu_s": _cpu_s() - cpu0,
         "report": report,
         "warnings": warnings,
         "peak_tree_rss_mib": mem.peak_bytes / 2**20,
@@ -210,6 +219,7 @@ def print_compare(res: dict[str, Any]) -> None:
     for key in ("workspace", "views", "photometric", "geometric", "fusion", "mesh", "total"):
         print(_row(key, tb.get(key), tn.get(key)))
     print(_row("run_dense wall", b["wall_s"], n["wall_s"]))
+    print(_row("run_dense CPU s (all processes)", b.get("cpu_s"), n.get("cpu_s")))
     per_b = tb.get("total", 0.0) / max(rb.get("views", 0), 1)
     per_n = tn.get("total", 0.0) / max(views, 1)
     print(_row("total per view", per_b, per_n, "{:9.3f}"))
@@ -220,6 +230,8 @@ def print_compare(res: dict[str, Any]) -> None:
     print(_row("photometric per pair (median)", pb.get("median"), pn.get("median"), "{:9.3f}"))
     print(_row("peak memory, process tree MiB", b["peak_tree_rss_mib"], n["peak_tree_rss_mib"], "{:9.0f}"))
     print(_row("depth maps written", rb["depth_maps"]["written"], rn["depth_maps"]["written"], "{:9.0f}"))
+    nb, nn = rb["depth_maps"]["no_neighbours"], rn["depth_maps"]["no_neighbours"]
+    print(_row("views without a neighbour", nb, nn, "{:9.0f}"))
     print(_row("pairs", rb.get("pairs"), rn.get("pairs"), "{:9.0f}"))
     print(_row("fused points", rb.get("fused_points"), rn.get("fused_points"), "{:9.0f}"))
     print(_row("mesh faces", rb.get("mesh_faces"), rn.get("mesh_faces"), "{:9.0f}"))
