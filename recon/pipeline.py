@@ -152,6 +152,7 @@ class _Context:
     logs: list[Path]
     progress: Progress
     warnings: list[str] = field(default_factory=list)
+    redo: bool = False  # the stage runs because of --from (at or after it): nothing of it is resumed
 
     def stage_report(self, stage: str) -> dict[str, Any]:
         rep = self.layout.read_stage_report(stage)
@@ -336,7 +337,7 @@ def stage_dense(ctx: _Context) -> dict[str, Any]:
     frames = read_frames_json(ctx.layout.sfm_frames)
     ctx.progress.begin("dense", "depth maps, fusion, mesh", planned_steps(frames))
     try:
-        report, warnings = run_dense(ctx.layout, frames, ctx.cfg.dense, ctx.progress.advance)
+        report, warnings = run_dense(ctx.layout, frames, ctx.cfg.dense, ctx.progress.advance, fresh=ctx.redo)
     finally:
         ctx.progress.end()
     ctx.warnings.extend(warnings)
@@ -406,6 +407,7 @@ def run(
         for later in STAGES[i:]:
             layout.invalidate(later)
         ctx.warnings = []
+        ctx.redo = i >= first_forced
         t0 = time.perf_counter()
         with _space_checked(name, layout, layout.stage_dir(name)):
             body = fn(ctx)
