@@ -54,9 +54,9 @@ import trimesh
 _TREE_ENV = "BENCH_DENSE_TREE"
 sys.path.insert(0, os.environ.get(_TREE_ENV) or str(Path(__file__).resolve().parents[1]))
 
+from aerial_common.run.frames import read_frames_json  # noqa: E402
+from aerial_common.run.layout import RunLayout  # noqa: E402
 from recon import evaluate as ev  # noqa: E402
-from recon.frames import read_frames_json  # noqa: E402
-from recon.layout import RunLayout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "runs" / "sample"

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from review.surface import DriftCorrection, Surface, SurfaceConfig, TriangleMesh
 from review.visibility import observations
 

@@ -122,7 +122,7 @@ def bench_browser(run: Path) -> dict[str, float] | None:
 def bench_baseline_startup(run: Path) -> dict[str, float]:
     import viser
 
-    from recon.layout import RunLayout
+    from aerial_common.run.layout import RunLayout
 
     t0 = time.perf_counter()
     RunLayout(run).load_frames()
@@ -169,7 +169,7 @@ def numpy_moller_trumbore(tri: np.ndarray, o: np.ndarray, d: np.ndarray) -> floa
 def bench_pick(faces_target: int, n_rays: int, tmp: Path) -> list[tuple[str, int, float, float, int]]:
     import open3d as o3d
 
-    from recon.layout import RunLayout
+    from aerial_common.run.layout import RunLayout
     from review.surface import Surface
 
     sub = int(max(1, round(np.log(faces_target / 20.0) / np.log(4.0))))

@@ -50,9 +50,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for the scene helper in tests/
 
+from aerial_common.run.frames import image_name  # noqa: E402
 from recon import colmap  # noqa: E402
 from recon.enhance import EnhanceConfig, enhance_frames  # noqa: E402
-from recon.frames import image_name  # noqa: E402
 from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm  # noqa: E402
 from tests.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
 

@@ -243,8 +243,8 @@ def eval_(
     overall and per height band (writes DIR/dense/eval.json)."""
     from aerial_common.config import load_config
     from aerial_common.errors import InputFileError
+    from aerial_common.run.layout import RunLayout
     from recon.evaluate import EvalConfig, evaluate_run, format_eval
-    from recon.layout import RunLayout
 
     cfg = load_config(config, EvalConfig) if config is not None else EvalConfig()
     layout = RunLayout(run_dir)
@@ -291,7 +291,7 @@ def export(
 ) -> None:
     """Write the inspectors' defects (CSV + crops, GeoJSON, JSON, HTML report) or revisit waypoints."""
     from aerial_common.config import load_config
-    from recon.layout import RunLayout
+    from aerial_common.run.layout import RunLayout
     from review.export import ExportConfig, export_defects, export_revisit
 
     cfg = load_config(config, ExportConfig) if config is not None else ExportConfig()

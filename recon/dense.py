@@ -53,12 +53,12 @@ import pycolmap
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError, UserError
+from aerial_common.run.frames import FrameRecord, atomic_write_text, image_name, replace_dir
+from aerial_common.run.layout import RunLayout
 from recon import depth as depth_mod
 from recon.colmap import colmap_log
 from recon.dense_views import Selection, View, ViewSelectionConfig, select_neighbours
 from recon.depth import DepthConfig, GeometricTask, PhotometricTask, TaskStats
-from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir
-from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig, build_mesh, fuse
 
 WORKSPACE_VERSION = 2  # bump when the maps' meaning or their filters change (2: hole rims kept)

@@ -3,7 +3,7 @@ channel, colours kept.
 
 Colour images are converted to LAB (8-bit) or YCrCb (8- and 16-bit) and CLAHE runs on L / Y only;
 grey images are equalised directly. The originals are never touched: enhanced copies go to the
-caller's output directory under the same image name (recon.frames.image_name), each written under a
+caller's output directory under the same image name (frames.image_name), each written under a
 temporary name and renamed. A manifest in the output directory records the settings and the images
 done, so a rerun with the same settings skips them (resumable) and a rerun with other settings redoes
 everything. Images are BGR(A) / grey numpy arrays as OpenCV reads them.
@@ -23,7 +23,7 @@ import numpy as np
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
-from recon.frames import FrameRecord, atomic_write_bytes, atomic_write_text, image_name
+from aerial_common.run.frames import FrameRecord, atomic_write_bytes, atomic_write_text, image_name
 
 MANIFEST = "enhance_manifest.json"
 

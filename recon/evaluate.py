@@ -56,8 +56,8 @@ from scipy.spatial import cKDTree
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from recon.frames import FrameRecord, read_frames_json
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord, read_frames_json
+from aerial_common.run.layout import RunLayout
 
 F64 = NDArray[np.float64]
 

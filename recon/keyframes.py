@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.config import spec
-from recon.frames import FrameRecord
+from aerial_common.run.frames import FrameRecord
 
 Decode = Callable[[FrameRecord], np.ndarray]
 

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from recon.frames import UMASK, atomic_write_bytes
+from aerial_common.run.frames import UMASK, atomic_write_bytes
 
 __all__ = ["FusionConfig", "MeshConfig", "FusionResult", "MeshResult", "fuse", "build_mesh"]
 

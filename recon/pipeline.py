@@ -1,7 +1,7 @@
 """`recon run` as a chain of stages over a run directory: ingest -> keyframes -> enhance -> sfm -> dense ->
 report.
 
-Each stage is a function from artifacts on disk (through recon.layout) to artifacts on disk, returning its
+Each stage is a function from artifacts on disk (through RunLayout) to artifacts on disk, returning its
 report; the runner writes that report last, with a resume key (a hash of the stage's configuration and of
 the key of the stage before it, the first one also of the input logs' fingerprints). A rerun skips every
 stage whose report carries the current key; `from_stage` redoes that stage and all after it; a stage that
@@ -34,14 +34,14 @@ import numpy as np
 
 from aerial_common.config import to_dict
 from aerial_common.errors import InputFileError, UserError
+from aerial_common.run.frames import FrameRecord, read_frames_json, write_frames_json
+from aerial_common.run.layout import STAGES, InputLog, RunLayout
 from recon import ingest as ingest_mod
 from recon import sources
 from recon.config import ReconConfig
 from recon.dense import planned_steps, run_dense
 from recon.enhance import enhance_frames
-from recon.frames import FrameRecord, read_frames_json, write_frames_json
 from recon.keyframes import select_keyframes
-from recon.layout import STAGES, InputLog, RunLayout
 from recon.report import build_report
 from recon.sfm import run_sfm
 

@@ -27,8 +27,13 @@ from rich.table import Table
 from rich.text import Text
 
 from aerial_common.config import spec
-from recon.frames import FrameRecord, atomic_write_bytes, atomic_write_text, rotation_difference_deg
-from recon.layout import RunLayout
+from aerial_common.run.frames import (
+    FrameRecord,
+    atomic_write_bytes,
+    atomic_write_text,
+    rotation_difference_deg,
+)
+from aerial_common.run.layout import RunLayout
 from recon.sfm import pose_errors
 
 STATUS_COLOURS = {

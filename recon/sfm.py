@@ -57,8 +57,14 @@ from scipy.spatial import cKDTree
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
+from aerial_common.run.frames import (
+    FrameRecord,
+    atomic_write_text,
+    image_name,
+    replace_dir,
+    rotation_difference_deg,
+)
 from recon import colmap
-from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir, rotation_difference_deg
 
 F64 = NDArray[np.float64]
 Georegistration = Literal["pose_priors", "sim3", "none"]

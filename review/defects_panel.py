@@ -20,7 +20,7 @@ import numpy as np
 import viser
 
 from aerial_common.errors import UserError
-from recon.frames import FrameRecord
+from aerial_common.run.frames import FrameRecord
 from review.records import CATEGORIES, DefectRecord, Observation
 from review.surface import Pick
 

@@ -19,7 +19,7 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from recon.frames import FrameRecord
+from aerial_common.run.frames import FrameRecord
 from review.scene import SELECTED_RGB, read_image
 from review.viewgeom import ImagePlane, fov_aspect, pose_wxyz_position, ray_hits_image, view_angles
 

@@ -25,7 +25,7 @@ from pyproj import Transformer
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.logcontract import Georeference
-from recon.layout import RunLayout
+from aerial_common.run.layout import RunLayout
 
 F64 = NDArray[np.float64]
 

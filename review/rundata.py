@@ -1,5 +1,5 @@
 """A run as the viewer reads it, loaded once: frames in time order, site metadata, flight paths and the
-model to draw. Everything read goes through recon.layout.RunLayout; nothing here writes into the run.
+model to draw. Everything read goes through RunLayout (aerial_common.run); nothing here writes into the run.
 
 Frames and units: site frame (origin at anchor A1, z up, metres); times in seconds on the mission clock.
 """
@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.errors import InputFileError
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 
 F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)

@@ -20,8 +20,8 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from aerial_common.config import spec
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from review.rundata import DisplayModel, RunData
 from review.viewgeom import ImagePlane, SceneOrigin, fov_aspect, pose_wxyz_position
 

@@ -37,8 +37,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError, UserError
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from review.records import Confidence
 
 log = logging.getLogger(__name__)

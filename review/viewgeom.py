@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from aerial_common.frames import xyzw_to_wxyz
-from recon.frames import FrameRecord
+from aerial_common.run.frames import FrameRecord
 
 F64 = NDArray[np.float64]
 

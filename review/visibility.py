@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from aerial_common.errors import InputFileError
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from review.records import Observation
 from review.surface import Surface
 

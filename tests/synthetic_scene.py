@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from aerial_common.frames import look_at
-from recon.frames import FrameRecord, image_name
+from aerial_common.run.frames import FrameRecord, image_name
 
 TOWER_XY_M = (13.0, 1.5)
 F64 = NDArray[np.float64]

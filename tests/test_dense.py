@@ -14,12 +14,12 @@ import pycolmap
 import pytest
 
 from aerial_common.errors import UserError
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from recon import depth as dm
 from recon.dense import DenseConfig, resolve_backend, run_dense
 from recon.dense_views import View, ViewSelectionConfig, select_neighbours
 from recon.depth import DepthConfig, pixel_rays
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig
 from tests.synthetic_scene import helix_poses, make_scene, render_dataset
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from aerial_common.errors import InputFileError
+from aerial_common.run.frames import FrameRecord
 from recon.enhance import MANIFEST, EnhanceConfig, enhance_frames, enhance_image
-from recon.frames import FrameRecord
 from tests.synthetic_scene import noise_texture
 
 

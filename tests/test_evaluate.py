@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from aerial_common.run.frames import FrameRecord, write_frames_json
+from aerial_common.run.layout import RunLayout
 from flightsim.structure import StructureConfig, build_turbine
 from recon import evaluate as ev
-from recon.frames import FrameRecord, write_frames_json
-from recon.layout import RunLayout
 
 L = 1.0  # box side, m
 CENTRE = np.array([0.0, 0.0, 2.0])  # well above the ground-exclusion height

@@ -26,12 +26,12 @@ from scipy.spatial.transform import Rotation
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam, rot_z
+from aerial_common.run.frames import read_frames_json
+from aerial_common.run.layout import RunLayout
 from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.logwriter import LogRates, McapLogWriter
 from recon import mcap_reader as mr
-from recon.frames import read_frames_json
 from recon.ingest import IngestConfig, describe_log, ingest
-from recon.layout import RunLayout
 from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
 from recon.sources import plan_sources
 from tests.ros2_fixture import split_extrinsic, write_ros2_log

@@ -12,7 +12,7 @@ import pytest
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
 from aerial_common.frames import RigidTransform, Rotation, look_at
-from recon.frames import FrameRecord
+from aerial_common.run.frames import FrameRecord
 from recon.keyframes import KeyframeConfig, narrow_fov_rad, select_by_pose, select_keyframes, thresholds
 from tests.synthetic_scene import noise_texture
 

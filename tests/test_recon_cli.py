@@ -12,11 +12,11 @@ import pytest
 from typer.testing import CliRunner
 
 from aerial_common.frames import look_at
+from aerial_common.run.frames import read_frames_csv, read_frames_json
+from aerial_common.run.layout import STAGES, RunLayout
 from recon import pipeline
 from recon.cli import app
 from recon.config import ReconConfig, load_recon_config
-from recon.frames import read_frames_csv, read_frames_json
-from recon.layout import STAGES, RunLayout
 from tests.ros2_fixture import write_ros2_log
 from tests.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
 from tests.test_ingest import EXTRINSIC, H, K, W, body_pose, noise_jpeg, write_mission_log

@@ -16,8 +16,8 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from aerial_common.frames import look_at
-from recon.frames import FrameRecord
-from recon.layout import InputLog, RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import InputLog, RunLayout
 from review.app import ReviewApp, ReviewConfig
 from review.cli import app as cli_app
 from review.cli import exposure_warning

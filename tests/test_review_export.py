@@ -26,8 +26,8 @@ from PIL import Image
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.frames import look_at
 from aerial_common.logcontract import Georeference
-from recon.frames import FrameRecord
-from recon.layout import InputLog, RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import InputLog, RunLayout
 from review import export as ex
 from review import formats
 from review.export import export_bytes, export_defects, export_path, export_revisit

@@ -11,7 +11,7 @@ import pytest
 
 from aerial_common.errors import InputFileError
 from aerial_common.logcontract import Georeference
-from recon.layout import RunLayout
+from aerial_common.run.layout import RunLayout
 from review.geo import enu_from_site, run_georeference, site_to_wgs84, site_yaw_to_azimuth_deg, wgs84_to_site
 
 GEOD = pyproj.Geod(ellps="WGS84")

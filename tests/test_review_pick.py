@@ -16,9 +16,9 @@ from scipy.spatial.transform import Rotation
 
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.frames import look_at
+from aerial_common.run.frames import FrameRecord, write_frames_json
+from aerial_common.run.layout import RunLayout
 from flightsim.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
-from recon.frames import FrameRecord, write_frames_json
-from recon.layout import RunLayout
 from review.surface import Surface, SurfaceConfig, TriangleMesh, pixel_ray
 from review.visibility import best_view, crop, observations, view_scores
 

@@ -13,8 +13,7 @@ import pytest
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError, InputFileError
-from recon import colmap
-from recon.frames import (
+from aerial_common.run.frames import (
     FrameRecord,
     frames_to_csv,
     read_frames_csv,
@@ -23,6 +22,7 @@ from recon.frames import (
     write_frames_csv,
     write_frames_json,
 )
+from recon import colmap
 from recon.sfm import SfmConfig, pose_errors, run_sfm, sequential_pairs, spatial_radius_m
 from tests.synthetic_scene import TOWER_XY_M, perturb_pose, render_dataset
 

@@ -12,11 +12,11 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from aerial_common.run.frames import read_frames_json
+from aerial_common.run.layout import RunLayout
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
 from flightsim.logwriter import LogRates, McapLogWriter
-from recon.frames import read_frames_json
 from recon.ingest import IngestConfig, ingest
-from recon.layout import RunLayout
 from recon.poses import PoseTrack
 from recon.smoother import ImuSeries, RangeSeries, SmootherConfig, smooth_trajectory, structure_blocker
 from tests.test_ingest import EXTRINSIC, SITE, D, H, K, W, noise_jpeg

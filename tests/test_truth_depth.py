@@ -12,11 +12,11 @@ import trimesh
 
 from aerial_common.errors import InputFileError
 from aerial_common.frames import look_at
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from recon import truth_depth as td
 from recon.colmap import camera_from_opencv
 from recon.depth import depth_map_path, normal_map_path, read_colmap_array
-from recon.frames import FrameRecord
-from recon.layout import RunLayout
 
 W, H = 96, 72
 K_CV = np.array([[80.0, 0.0, (W - 1) / 2.0 + 1.3], [0.0, 82.0, (H - 1) / 2.0 - 0.7], [0.0, 0.0, 1.0]])

@@ -1,0 +1,2 @@
+"""The run directory contract: what `recon run` writes and `review` reads (layout.py: paths, manifest,
+stage reports; frames.py: the frames table). docs/run-layout.md is the prose version."""
