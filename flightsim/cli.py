@@ -16,6 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from aerial_common.cli import user_errors
 from aerial_common.config import dump_json
 from aerial_common.errors import UserError
+from aerial_common.run.atomic import atomic_write_text
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Simulate drone inspection missions.")
 console = Console(stderr=True)
@@ -30,15 +31,9 @@ def _overrides(wind: str | None, seed: int | None) -> dict[str, Any]:
     return out
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-
-
 def _write_outputs(result, metrics: dict, out: Path, plots: bool) -> None:  # noqa: ANN001 - SimulationResult
     """metrics.json (atomic), the plots, and the terminal summary: the same for `fly` and `revisit`."""
-    _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
         from flightsim.plots import plot_errors, plot_paths
 
@@ -134,7 +129,7 @@ def _prepare_out(out: Path, cfg: Any) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    _write_text_atomic(out / "config.resolved.json", dump_json(cfg))
+    atomic_write_text(out / "config.resolved.json", dump_json(cfg))
 
 
 @contextmanager
@@ -255,7 +250,7 @@ def plan(
         summary = plan_mission(build_turbine(cfg.structure), cfg.planner).summary()
     text = json.dumps(summary, indent=2)
     if json_out:
-        _write_text_atomic(json_out, text)
+        atomic_write_text(json_out, text)
     console.print(
         f"Δλ = {summary['slice_spacing_m']:.2f} m, {len(summary['slices'])} slices, "
         f"mission {summary['mission_duration_s']:.0f} s"

@@ -53,7 +53,8 @@ import pycolmap
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError, UserError
-from aerial_common.run.frames import FrameRecord, atomic_write_text, image_name, replace_dir
+from aerial_common.run.atomic import atomic_write_text, replace_dir
+from aerial_common.run.frames import FrameRecord, image_name
 from aerial_common.run.layout import RunLayout
 from recon import depth as depth_mod
 from recon.colmap import colmap_log

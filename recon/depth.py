@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -52,6 +51,7 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
+from aerial_common.run.atomic import atomic_path
 from recon.dense_views import View
 
 F32 = NDArray[np.float32]
@@ -172,27 +172,16 @@ def normal_map_path(workspace: Path, name: str, kind: str) -> Path:
     return Path(workspace) / "stereo" / "normal_maps" / f"{name}.{kind}.bin"
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def write_colmap_array(path: Path, planes: F32) -> None:
     """A COLMAP .bin map (text header "W&H&C&", then the C planes of H x W little-endian float32, the
     layout of COLMAP's Mat<float>::Write, which pycolmap's DepthMap / NormalMap read) from (C, H, W),
     atomically. Written here rather than through pycolmap's from_array + write, which took 10x longer
     (35 ms for a 640x480 normal map)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = np.ascontiguousarray(planes, dtype="<f4")
     c, h, w = data.shape
-    tmp = _tmp(path)
-    try:
-        with tmp.open("wb") as f:
-            f.write(f"{w}&{h}&{c}&".encode("ascii"))
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, tmp.open("wb") as f:
+        f.write(f"{w}&{h}&{c}&".encode("ascii"))
+        f.write(data.tobytes())
 
 
 def write_depth_map(path: Path, depth_m: F32) -> None:

@@ -23,7 +23,8 @@ import numpy as np
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
-from aerial_common.run.frames import FrameRecord, atomic_write_bytes, atomic_write_text, image_name
+from aerial_common.run.atomic import atomic_write_bytes, atomic_write_text
+from aerial_common.run.frames import FrameRecord, image_name
 
 MANIFEST = "enhance_manifest.json"
 

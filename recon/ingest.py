@@ -40,7 +40,8 @@ from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam
-from aerial_common.run.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
+from aerial_common.run.atomic import atomic_write_bytes, replace_dir
+from aerial_common.run.frames import FrameRecord, write_frames_json
 from aerial_common.run.layout import InputLog, RunLayout
 from recon import mcap_reader as mr
 from recon.poses import PoseTrack, StaticTree, camera_centre_covariance

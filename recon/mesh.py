@@ -32,9 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import struct
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -46,7 +44,7 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from aerial_common.run.frames import UMASK, atomic_write_bytes
+from aerial_common.run.atomic import atomic_path, atomic_write_bytes
 
 __all__ = ["FusionConfig", "MeshConfig", "FusionResult", "MeshResult", "fuse", "build_mesh"]
 
@@ -177,21 +175,15 @@ def fuse(workspace: Path, out_ply: Path, cfg: FusionConfig) -> FusionResult:
     names = _check_workspace(workspace)
     need_gb = workspace_gb(workspace, names)
     preload = not 0 < cfg.cache_size_gb < need_gb
-    out_ply.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out_ply.name}.", suffix=".tmp.ply", dir=out_ply.parent)
-    os.fchmod(fd, 0o666 & ~UMASK)  # mkstemp's 0600 would make the shared artifact private
-    os.close(fd)
-    tmp = Path(tmp_name)
-    vis = Path(f"{tmp}.vis")  # stereo_fusion writes point->image visibility beside the PLY; not used here
-    try:
-        points = _stereo_fusion(workspace, tmp, cfg, use_cache=not preload)
-        if points > 0:
-            os.replace(tmp, out_ply)
-        else:
+    with atomic_path(out_ply, suffix=".tmp.ply") as tmp:
+        vis = Path(f"{tmp}.vis")  # stereo_fusion writes point->image visibility beside the PLY; not used here
+        try:
+            points = _stereo_fusion(workspace, tmp, cfg, use_cache=not preload)
+        finally:
+            vis.unlink(missing_ok=True)
+        if points == 0:  # nothing to publish: no fused.ply rather than an empty one
+            tmp.unlink(missing_ok=True)
             out_ply.unlink(missing_ok=True)
-    finally:
-        tmp.unlink(missing_ok=True)
-        vis.unlink(missing_ok=True)
     return FusionResult(
         points=points,
         seconds=time.perf_counter() - t0,
@@ -504,17 +496,10 @@ def _simplify(mesh: Any, max_faces: int, method: str) -> Any:
 
 
 def _write_mesh_ply(o3d: Any, mesh: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     # Open3D picks the writer from the extension, so the temporary name must end in .ply.
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.ply", dir=path.parent)
-    os.fchmod(fd, 0o666 & ~UMASK)
-    os.close(fd)
-    try:
-        if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False):
+    with atomic_path(path, suffix=".tmp.ply") as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
             raise OSError(f"{path}: Open3D could not write the mesh")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
 
 
 def _glb_bytes(mesh: Any) -> bytes:

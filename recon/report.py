@@ -27,12 +27,8 @@ from rich.table import Table
 from rich.text import Text
 
 from aerial_common.config import spec
-from aerial_common.run.frames import (
-    FrameRecord,
-    atomic_write_bytes,
-    atomic_write_text,
-    rotation_difference_deg,
-)
+from aerial_common.run.atomic import atomic_write_bytes, atomic_write_text
+from aerial_common.run.frames import FrameRecord, rotation_difference_deg
 from aerial_common.run.layout import RunLayout
 from recon.sfm import pose_errors
 

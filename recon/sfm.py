@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import time
 from collections import defaultdict
@@ -57,13 +56,8 @@ from scipy.spatial import cKDTree
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
-from aerial_common.run.frames import (
-    FrameRecord,
-    atomic_write_text,
-    image_name,
-    replace_dir,
-    rotation_difference_deg,
-)
+from aerial_common.run.atomic import atomic_path, atomic_write_text, replace_dir
+from aerial_common.run.frames import FrameRecord, image_name, rotation_difference_deg
 from recon import colmap
 
 F64 = NDArray[np.float64]
@@ -289,10 +283,9 @@ def _write_model(model: colmap.SparseModel, work_dir: Path, text: bool) -> tuple
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     model.write(tmp, text=text)
-    ply_tmp = work_dir / ".points.ply.tmp"
-    model.export_ply(ply_tmp)
-    replace_dir(tmp, model_dir)
-    os.replace(ply_tmp, ply)
+    with atomic_path(ply, suffix=".tmp.ply") as ply_tmp:
+        model.export_ply(ply_tmp)
+        replace_dir(tmp, model_dir)
     return model_dir, ply
 
 

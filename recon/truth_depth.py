@@ -41,7 +41,8 @@ import trimesh
 from numpy.typing import NDArray
 
 from aerial_common.errors import InputFileError, UserError
-from aerial_common.run.frames import FrameRecord, atomic_write_text, image_name, replace_dir
+from aerial_common.run.atomic import atomic_write_text, replace_dir
+from aerial_common.run.frames import FrameRecord, image_name
 from aerial_common.run.layout import RunLayout
 from recon.colmap import camera_from_opencv
 from recon.depth import depth_map_path, normal_map_path, write_depth_map, write_normal_map

@@ -34,7 +34,8 @@ import numpy as np
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.logcontract import SITE_FRAME, Georeference
-from aerial_common.run.frames import UMASK, FrameRecord, atomic_write_bytes, atomic_write_text, replace_dir
+from aerial_common.run.atomic import UMASK, atomic_write_bytes, atomic_write_text, replace_dir
+from aerial_common.run.frames import FrameRecord
 from aerial_common.run.layout import RunLayout
 from review import geo
 from review.formats import (

@@ -60,7 +60,7 @@ def test_camera_mount_and_look_at():
 
 
 def test_atomic_writes_get_the_permissions_of_a_plain_open(tmp_path: Path) -> None:
-    from aerial_common.run.frames import UMASK, atomic_write_text
+    from aerial_common.run.atomic import UMASK, atomic_write_text
 
     atomic_write_text(tmp_path / "a.json", "{}")
     (tmp_path / "b.json").write_text("{}")

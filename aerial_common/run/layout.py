@@ -9,7 +9,7 @@ reads through it; no other code builds paths inside a run. docs/run-layout.md is
     <run>/<stage>/report.json   a stage's report, written last: its presence (with the right key) means "done"
     <run>/ingest/…  keyframes/…  enhance/…  sfm/…  report/…   each stage's artifacts (see the properties)
 
-Every file is written under a temporary name and renamed (frames.atomic_write_*), directories are
+Every file is written under a temporary name and renamed (aerial_common.run.atomic), directories are
 built beside their final name and renamed, so a killed job leaves either the old artifact or the new one.
 Paths are plain `pathlib.Path`s; frames' `image_path` values are posix paths relative to `images_dir`.
 """
@@ -28,13 +28,8 @@ from typing import Any
 import numpy as np
 
 from aerial_common.errors import InputFileError, UserError
-from aerial_common.run.frames import (
-    FrameRecord,
-    atomic_write_text,
-    read_frames_json,
-    write_frames_csv,
-    write_frames_json,
-)
+from aerial_common.run.atomic import atomic_write_text
+from aerial_common.run.frames import FrameRecord, read_frames_json, write_frames_csv, write_frames_json
 
 STAGES: tuple[str, ...] = ("ingest", "keyframes", "enhance", "sfm", "dense", "report")
 RUN_FORMAT = "aerial-inspector recon run"
