@@ -16,14 +16,22 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from recon import mcap_reader as mr
 
-if TYPE_CHECKING:
-    from recon.ingest import IngestConfig
+
+class TopicChoice(Protocol):
+    """The topics a user named (recon.ingest.IngestConfig has these fields); empty: found in the index."""
+
+    @property
+    def image_topics(self) -> tuple[str, ...]: ...
+    @property
+    def pose_topics(self) -> tuple[str, ...]: ...
+    @property
+    def calibration_topics(self) -> tuple[str, ...]: ...
 
 
 @dataclass(frozen=True)
@@ -104,7 +112,7 @@ def _pick(
     return min(pool, key=key)
 
 
-def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
+def plan_sources(index: mr.LogIndex, cfg: TopicChoice) -> list[AgentSource]:
     """The cameras of one log and, for each, its calibration, pose and truth topics (index only)."""
     path = index.path
     kinds = (mr.KIND_IMAGE, mr.KIND_RAW_IMAGE)
@@ -190,7 +198,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
     return out
 
 
-def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
+def planned_images(paths: Sequence[Path], cfg: TopicChoice) -> int:
     """How many image messages ingest will read (index only; for progress bars)."""
     return sum(s.n_images for p in paths for s in plan_sources(mr.read_index(p), cfg))
 

@@ -21,39 +21,28 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import viser
 from numpy.typing import ArrayLike
 
-from aerial_common.config import spec
 from aerial_common.errors import UserError
 from review import visibility
 from review.defect_markers import DefectMarkers
 from review.defects_panel import DefectsPanel
 from review.frames_panel import FramesPanel
+from review.host import ReviewConfig
 from review.panels import populate_export, populate_layers
 from review.records import DefectRecord, Observation
 from review.rundata import RunData, load_display_model, load_run, load_structure
-from review.scene import SceneConfig, StaticScene, build_scene, start_thumbnails
+from review.scene import StaticScene, build_scene, start_thumbnails
 from review.store import DefectStore
 from review.surface import Pick, Surface
 from review.viewgeom import rays_hit_planes
 
 log = logging.getLogger(__name__)
 DEFAULT_HOST = "127.0.0.1"
-
-
-@dataclass(frozen=True)
-class ReviewConfig:
-    scene: SceneConfig = spec(default_factory=SceneConfig)
-    poll_s: float = spec(1.0, lo=0.05, hi=60.0, doc="how often the store's revision is polled, seconds")
-    panel_image_px: int | None = spec(None, lo=64, hi=20_000, doc="frame image in the panel; None: full size")
-    selected_frustum_px: int = spec(480, lo=32, hi=4096, doc="image on the highlighted frustum, pixels")
-    max_view_angle_deg: float = spec(75.0, lo=5.0, hi=89.0, doc="observations: largest view-normal angle")
-    crop_px: int = spec(160, lo=32, hi=1024, doc="best-view crop size, pixels")
 
 
 def _unit(v: ArrayLike) -> np.ndarray:

@@ -14,18 +14,15 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
 
 from aerial_common.errors import UserError
 from aerial_common.run.frames import FrameRecord
+from review.host import Tab
 from review.records import CATEGORIES, DefectRecord, Observation
 from review.surface import Pick
-
-if TYPE_CHECKING:
-    from review.app import Session
 
 log = logging.getLogger(__name__)
 NONE = "(none)"
@@ -86,7 +83,7 @@ def observations_markdown(obs: Sequence[Observation], best: Observation | None, 
 
 
 class DefectsPanel:
-    def __init__(self, session: Session, gui: viser.GuiApi, scene: viser.SceneApi) -> None:
+    def __init__(self, session: Tab, gui: viser.GuiApi, scene: viser.SceneApi) -> None:
         self.session = session
         self.app = session.app
         self.scene = scene

@@ -47,12 +47,10 @@ from review.formats import (
     REVISIT_FORMAT,
     REVISIT_FORMAT_VERSION,
     SUFFIXES,
-    ExportData,
-    ExportedDefect,
     dumps,
     render,
 )
-from review.records import DefectRecord, Observation
+from review.records import DefectRecord, ExportData, ExportedDefect, Observation
 from review.revisit import DefectTarget, RevisitConfig, StructureModel, plan_revisit
 
 if TYPE_CHECKING:

@@ -23,15 +23,14 @@ import io
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from aerial_common.errors import UserError
-from aerial_common.logcontract import SITE_FRAME, Georeference
+from aerial_common.logcontract import SITE_FRAME
 from review import geo
-from review.records import DefectRecord, Observation
+from review.records import ExportData, ExportedDefect, Observation
 
 FORMATS: tuple[str, ...] = ("csv", "geojson", "json", "html")
 REVISIT = "revisit"
@@ -70,34 +69,6 @@ WGS84_DOC: dict[str, str] = {
     "method": "pyproj: site -> local ENU at the origin (heading) -> inverse topocentric -> geodetic",
 }
 _CSV_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
-
-
-@dataclass(frozen=True)
-class ExportedDefect:
-    """A stored defect with what the export derives from the run: its views, crop and WGS84 position."""
-
-    record: DefectRecord
-    observations: tuple[Observation, ...]
-    best: Observation | None
-    crop_jpeg: bytes | None  # best-view crop, JPEG
-    wgs84: tuple[float, float, float] | None  # latitude (deg), longitude (deg), ellipsoidal height (m)
-
-    @property
-    def crop_name(self) -> str:
-        return f"defect_{self.record.id:04d}.jpg"
-
-
-@dataclass(frozen=True)
-class ExportData:
-    run_name: str
-    run_created_utc: str | None
-    mission: str | None
-    mission_start_utc: str | None
-    generated_utc: str
-    site: dict[str, Any]  # anchors_m / anchor_names as in ingest/site.json
-    georeference: Georeference | None
-    defects: tuple[ExportedDefect, ...]
-    warnings: tuple[str, ...] = field(default=())
 
 
 def _num(v: float | None, digits: int | None = None) -> str:

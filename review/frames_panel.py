@@ -13,18 +13,15 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
 from numpy.typing import NDArray
 
 from aerial_common.run.frames import FrameRecord
+from review.host import Viewer
 from review.scene import SELECTED_RGB, read_image
 from review.viewgeom import ImagePlane, fov_aspect, pose_wxyz_position, ray_hits_image, view_angles
-
-if TYPE_CHECKING:
-    from review.app import ReviewApp
 
 log = logging.getLogger(__name__)
 ALL_AGENTS = "all agents"
@@ -56,7 +53,7 @@ def frame_markdown(frame: FrameRecord) -> str:
 class FramesPanel:
     def __init__(
         self,
-        app: ReviewApp,
+        app: Viewer,
         gui: viser.GuiApi,
         scene: viser.SceneApi,
         client: viser.ClientHandle | None,

@@ -7,15 +7,11 @@ GeoJSON without a georeference) becomes a notification in the tab, never an exit
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import viser
 
 from aerial_common.errors import UserError
+from review.host import Tab
 from review.scene import StaticScene
-
-if TYPE_CHECKING:
-    from review.app import Session
 
 FORMAT_LABELS = {
     "csv": "CSV table",
@@ -53,7 +49,7 @@ def populate_layers(gui: viser.GuiApi, st: StaticScene) -> dict[str, viser.GuiCh
     return boxes
 
 
-def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiButtonHandle]:
+def populate_export(session: Tab, gui: viser.GuiApi) -> dict[str, viser.GuiButtonHandle]:
     from review import export
 
     buttons: dict[str, viser.GuiButtonHandle] = {}
@@ -65,7 +61,7 @@ def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiB
     return buttons
 
 
-def download(session: Session, fmt: str) -> tuple[str, bytes] | None:
+def download(session: Tab, fmt: str) -> tuple[str, bytes] | None:
     from review import export
 
     try:

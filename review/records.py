@@ -1,4 +1,5 @@
-"""The inspector's records: a defect as stored, exported and shown, and a frame's view of it.
+"""The inspector's records: a defect as stored, exported and shown, a frame's view of it, and what an export
+shows of each defect (ExportData: every format renders it).
 
 One definition shared by the store (review/store.py, SQLite), the pick and visibility code, the viewer and
 every export format, so a field means the same thing everywhere.
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
+
+from aerial_common.logcontract import Georeference
 
 CATEGORIES: tuple[str, ...] = ("crack", "erosion", "corrosion", "coating_damage", "lightning", "other")
 SEVERITIES: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -98,3 +101,31 @@ class DefectRecord:
             "version": self.version,
             "observations": [o.to_dict() for o in self.observations],
         }
+
+
+@dataclass(frozen=True)
+class ExportedDefect:
+    """A stored defect with what the export derives from the run: its views, crop and WGS84 position."""
+
+    record: DefectRecord
+    observations: tuple[Observation, ...]
+    best: Observation | None
+    crop_jpeg: bytes | None  # best-view crop, JPEG
+    wgs84: tuple[float, float, float] | None  # latitude (deg), longitude (deg), ellipsoidal height (m)
+
+    @property
+    def crop_name(self) -> str:
+        return f"defect_{self.record.id:04d}.jpg"
+
+
+@dataclass(frozen=True)
+class ExportData:
+    run_name: str
+    run_created_utc: str | None
+    mission: str | None
+    mission_start_utc: str | None
+    generated_utc: str
+    site: dict[str, Any]  # anchors_m / anchor_names as in ingest/site.json
+    georeference: Georeference | None
+    defects: tuple[ExportedDefect, ...]
+    warnings: tuple[str, ...] = field(default=())

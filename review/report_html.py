@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import base64
 from html import escape
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from review.formats import ExportData, ExportedDefect
+from review.records import ExportData, ExportedDefect
 
 MAX_OBSERVATION_ROWS = 25
 
