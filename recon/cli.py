@@ -263,47 +263,6 @@ def eval_(
     _stdout_console().print(f"wrote {layout.eval_json}")
 
 
-class ExportFormat(StrEnum):
-    csv = "csv"
-    geojson = "geojson"
-    json = "json"
-    html = "html"
-    revisit = "revisit"
-
-
-@app.command()
-@user_errors
-def export(
-    run_dir: Annotated[Path, typer.Argument(help="a run directory (recon run … -o DIR)")],
-    fmt: Annotated[ExportFormat, typer.Option("--format", "-f", help="what to write")] = ExportFormat.csv,
-    out_name: Annotated[
-        str | None,
-        typer.Option("--out", "-o", help="file name inside DIR/exports (default: defects.<ext>)"),
-    ] = None,
-    standoff: Annotated[
-        float | None,
-        typer.Option("--standoff", help="revisit: camera distance from each defect, m (default: as flown)"),
-    ] = None,
-    config: Annotated[
-        Path | None,
-        typer.Option("--config", help="export TOML: \\[georeference] (overrides the log's) and \\[revisit]"),
-    ] = None,
-) -> None:
-    """Write the inspectors' defects (CSV + crops, GeoJSON, JSON, HTML report) or revisit waypoints."""
-    from aerial_common.config import load_config
-    from aerial_common.run.layout import RunLayout
-    from review.export import ExportConfig, export_defects, export_revisit
-
-    cfg = load_config(config, ExportConfig) if config is not None else ExportConfig()
-    layout = RunLayout(run_dir)
-    layout.read_manifest()  # a one-line error for a directory that is not a run
-    if fmt is ExportFormat.revisit:
-        path = export_revisit(layout, out_name, standoff, georef=cfg.georef(), cfg=cfg.revisit)
-    else:
-        path = export_defects(layout, fmt.value, out_name, georef=cfg.georef())
-    _stdout_console().print(f"wrote {path}")
-
-
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

@@ -1,6 +1,7 @@
 """`review` command line: a thin shell over review.app.
 
     review serve runs/NAME [--host 127.0.0.1] [--port 8080] [--inspector NAME]
+    review export runs/NAME [--format csv|geojson|json|html|revisit] [-o NAME] [--config export.toml]
 
 Binds the loopback interface unless another host is asked for, and then warns: the viewer has no login, so
 anyone who can reach the port can read the run and edit its defects. Errors in the run directory become one
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import ipaddress
 import sys
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -29,6 +31,48 @@ app = typer.Typer(
 @app.callback()
 def _main() -> None:
     """Browse a recon run in the browser and record defects."""
+
+
+class ExportFormat(StrEnum):
+    csv = "csv"
+    geojson = "geojson"
+    json = "json"
+    html = "html"
+    revisit = "revisit"
+
+
+@app.command()
+@user_errors
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory (recon run … -o DIR)")],
+    fmt: Annotated[ExportFormat, typer.Option("--format", "-f", help="what to write")] = ExportFormat.csv,
+    out_name: Annotated[
+        str | None,
+        typer.Option("--out", "-o", help="file name inside DIR/exports (default: defects.<ext>)"),
+    ] = None,
+    standoff: Annotated[
+        float | None,
+        typer.Option("--standoff", help="revisit: camera distance from each defect, m (default: as flown)"),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", help="export TOML: \\[georeference] (overrides the log's) and \\[revisit]"),
+    ] = None,
+) -> None:
+    """Write the inspectors' defects (CSV + crops, GeoJSON, JSON, HTML report) or revisit waypoints into
+    RUN/exports."""
+    from aerial_common.config import load_config
+    from aerial_common.run.layout import RunLayout
+    from review.export import ExportConfig, export_defects, export_revisit
+
+    cfg = load_config(config, ExportConfig) if config is not None else ExportConfig()
+    layout = RunLayout(run_dir)
+    layout.read_manifest()  # a one-line error for a directory that is not a run
+    if fmt is ExportFormat.revisit:
+        path = export_revisit(layout, out_name, standoff, georef=cfg.georef(), cfg=cfg.revisit)
+    else:
+        path = export_defects(layout, fmt.value, out_name, georef=cfg.georef())
+    print(f"wrote {path}")
 
 
 def is_loopback(host: str) -> bool:

@@ -1,6 +1,6 @@
 """Defect exports (csv, json, geojson, html) and revisit waypoints, written under RunLayout.exports_dir.
 
-One library entry point for `recon export` and the viewer's export button: `export_defects` writes a file,
+One library entry point for `review export` and the viewer's export button: `export_defects` writes a file,
 `export_bytes` returns a download. Each defect carries id, category, severity, note, inspector, site-frame
 position (m) and outward unit normal, confidence, the frames that see it with the pixel it projects to
 (review.visibility over every frame of the run), the best view and a JPEG crop of it; with a georeference
@@ -61,7 +61,7 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,119}")
 
 @dataclass(frozen=True)
 class ExportConfig:
-    """`recon export` settings (a config section for the CLI): a georeference for runs whose log has none
+    """`review export` settings (a config section for the CLI): a georeference for runs whose log has none
     (or to correct it) and how revisit waypoints are placed."""
 
     georeference: geo.GeoreferenceConfig | None = spec(

@@ -1,7 +1,7 @@
 """Small panels: the layer toggles (shared by every tab, like the nodes they switch) and the export buttons
 (per tab: the download goes to the tab that asked).
 
-Exports call review.export.export_bytes, the same function as `recon export`; a UserError from it (for example
+Exports call review.export.export_bytes, as `review export` does; a UserError from it (for example
 GeoJSON without a georeference) becomes a notification in the tab, never an exit.
 """
 

@@ -402,31 +402,3 @@ def test_info_shows_topics_and_picks(ros2_log: Path, noise_log: Path) -> None:
 def test_default_config_file_matches_the_defaults() -> None:
     path = Path(__file__).resolve().parents[1] / "configs" / "recon.toml"
     assert load_recon_config(path) == ReconConfig() == load_recon_config(None)
-
-
-# --------------------------------------------------------------------------- export
-
-
-def test_export_writes_inside_the_run_and_refuses_escapes(
-    noise_log: Path, fast_config: Path, tmp_path: Path
-) -> None:
-    from review.records import DefectRecord
-    from review.store import DefectStore
-
-    out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
-    layout = RunLayout(out)
-    with DefectStore(layout.defects_db) as store:
-        store.add(DefectRecord("crack", 4, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0), "approximate", note="<b>x</b>"))
-    r = recon("export", out, "--format", "json")
-    assert r.exit_code == 0, r.output
-    doc = json.loads((layout.exports_dir / "defects.json").read_text())
-    [d] = doc["defects"]
-    assert d["category"] == "crack" and d["position_m"] == [1.0, 2.0, 3.0] and d["note"] == "<b>x</b>"
-    r = recon("export", out, "--format", "html", "-o", "report.html")
-    assert r.exit_code == 0 and "&lt;b&gt;x&lt;/b&gt;" in (layout.exports_dir / "report.html").read_text()
-    r = recon("export", out, "--format", "csv", "-o", "../evil.csv")
-    assert r.exit_code == 2 and error_line(r).startswith("error: export file name")
-    assert not (out / "evil.csv").exists() and not (tmp_path / "evil.csv").exists()
-    r = recon("export", tmp_path / "nothing", "--format", "json")
-    assert r.exit_code == 2 and "not a recon run directory" in error_line(r)

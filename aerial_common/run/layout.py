@@ -203,7 +203,7 @@ class RunLayout:
 
     @property
     def exports_dir(self) -> Path:
-        """Where `recon export` and the viewer's export button write (names cannot leave this folder)."""
+        """Where `review export` and the viewer's export button write (names cannot leave this folder)."""
         return self.root / "exports"
 
     # --- report ---------------------------------------------------------------------------------------
