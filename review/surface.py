@@ -194,12 +194,10 @@ def _registered(frame: FrameRecord) -> bool:
 class DriftCorrection:
     """Corrects the UWB pose of a frame SfM did not register with the offset between the refined and the UWB
     pose of its agent's registered frames just before and after it, interpolated in time (linear for the
-    camera centre, slerp for the world-frame rotation). The UWB/IMU estimate drifts slowly (an attitude
-    error of about a degree on the sample run, which moves a pick by 12 cm at 7 m), so the neighbours'
-    offset is mostly this frame's too; measured on the sample run (leave-one-out over registered frames,
-    neighbours 2 s apart): orientation error 0.85-1.05 deg -> 0.17-0.20 deg, picks 16 cm -> 6 cm (medians).
-    Only between two registered frames at most `max_gap_s` apart; elsewhere (a long unregistered stretch,
-    the ends) the UWB pose stays.
+    camera centre, slerp for the world-frame rotation). The UWB/IMU estimate drifts slowly, so the
+    neighbours' offset is mostly this frame's too (docs/review.md has the figures). Only between two
+    registered frames at most `max_gap_s` apart; elsewhere (a long unregistered stretch, the ends) the UWB
+    pose stays.
     """
 
     def __init__(self, frames: Sequence[FrameRecord], max_gap_s: float) -> None:
