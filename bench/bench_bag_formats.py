@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.frames import read_frames_json
+from aerial_common.run.frames import read_frames_json
 from recon.rosbag_writer import convert_log
 
 CONFIG = """

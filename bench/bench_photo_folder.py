@@ -39,9 +39,9 @@ from scipy.spatial.transform import Rotation
 
 from aerial_common import logcontract as lc
 from aerial_common.geodesy import enu_from_site, site_to_wgs84, wgs84_to_site
-from recon.frame_geo import georeference
-from recon.frames import read_frames_json
-from recon.layout import RunLayout
+from aerial_common.run.frame_geo import georeference
+from aerial_common.run.frames import read_frames_json
+from aerial_common.run.layout import RunLayout
 from recon.photos import _ENU_FROM_NED, _GIMBAL_FROM_CAM
 from tests.photo_fixture import dji_xmp, write_photo
 

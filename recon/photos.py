@@ -49,8 +49,8 @@ from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.geodesy import wgs84_to_site
-from recon.frames import FrameRecord
-from recon.layout import InputLog, RunLayout
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import InputLog, RunLayout
 
 F64 = NDArray[np.float64]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")

@@ -16,15 +16,23 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from recon import logs, photos
 from recon import mcap_reader as mr
 
-if TYPE_CHECKING:
-    from recon.ingest import IngestConfig
+
+class TopicChoice(Protocol):
+    """The topics a user named (recon.ingest.IngestConfig has these fields); empty: found in the index."""
+
+    @property
+    def image_topics(self) -> tuple[str, ...]: ...
+    @property
+    def pose_topics(self) -> tuple[str, ...]: ...
+    @property
+    def calibration_topics(self) -> tuple[str, ...]: ...
 
 
 @dataclass(frozen=True)
@@ -105,7 +113,7 @@ def _pick(
     return min(pool, key=key)
 
 
-def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
+def plan_sources(index: mr.LogIndex, cfg: TopicChoice) -> list[AgentSource]:
     """The cameras of one log and, for each, its calibration, pose and truth topics (index only)."""
     path = index.path
     kinds = (mr.KIND_IMAGE, mr.KIND_RAW_IMAGE)
@@ -193,7 +201,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
     return out
 
 
-def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
+def planned_images(paths: Sequence[Path], cfg: TopicChoice) -> int:
     """How many image messages ingest will read (index only; for progress bars)."""
     if photos.is_photo_input(paths):
         return len(photos.list_photos(paths))

@@ -1,6 +1,6 @@
 """Defect exports (csv, json, geojson, html) and revisit waypoints, written under RunLayout.exports_dir.
 
-One library entry point for `recon export` and the viewer's export button: `export_defects` writes a file,
+One library entry point for `review export` and the viewer's export button: `export_defects` writes a file,
 `export_bytes` returns a download. Each defect carries id, category, severity, note, inspector, site-frame
 position (m) and outward unit normal, confidence, the frames that see it with the pixel it projects to
 (review.visibility over every frame of the run), the best view and a JPEG crop of it; with a georeference
@@ -34,8 +34,9 @@ import numpy as np
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.logcontract import SITE_FRAME, Georeference
-from recon.frames import UMASK, FrameRecord, atomic_write_bytes, atomic_write_text, replace_dir
-from recon.layout import RunLayout
+from aerial_common.run.atomic import UMASK, atomic_write_bytes, atomic_write_text, replace_dir
+from aerial_common.run.frames import FrameRecord
+from aerial_common.run.layout import RunLayout
 from review import geo
 from review.formats import (
     CROP_JPEG_QUALITY,
@@ -46,12 +47,10 @@ from review.formats import (
     REVISIT_FORMAT,
     REVISIT_FORMAT_VERSION,
     SUFFIXES,
-    ExportData,
-    ExportedDefect,
     dumps,
     render,
 )
-from review.records import DefectRecord, Observation
+from review.records import DefectRecord, ExportData, ExportedDefect, Observation
 from review.revisit import DefectTarget, RevisitConfig, StructureModel, plan_revisit
 
 if TYPE_CHECKING:
@@ -62,7 +61,7 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,119}")
 
 @dataclass(frozen=True)
 class ExportConfig:
-    """`recon export` settings (a config section for the CLI): a georeference for runs whose log has none
+    """`review export` settings (a config section for the CLI): a georeference for runs whose log has none
     (or to correct it) and how revisit waypoints are placed."""
 
     georeference: geo.GeoreferenceConfig | None = spec(

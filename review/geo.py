@@ -25,7 +25,7 @@ from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.geodesy import enu_from_site, site_to_wgs84, wgs84_to_site  # noqa: F401 (re-exported)
 from aerial_common.logcontract import Georeference
-from recon.layout import RunLayout
+from aerial_common.run.layout import RunLayout
 
 F64 = NDArray[np.float64]
 

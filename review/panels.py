@@ -1,21 +1,17 @@
 """Small panels: the layer toggles (shared by every tab, like the nodes they switch) and the export buttons
 (per tab: the download goes to the tab that asked).
 
-Exports call review.export.export_bytes, the same function as `recon export`; a UserError from it (for example
+Exports call review.export.export_bytes, as `review export` does; a UserError from it (for example
 GeoJSON without a georeference) becomes a notification in the tab, never an exit.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import viser
 
 from aerial_common.errors import UserError
+from review.host import Tab
 from review.scene import StaticScene
-
-if TYPE_CHECKING:
-    from review.app import Session
 
 FORMAT_LABELS = {
     "csv": "CSV table",
@@ -53,7 +49,7 @@ def populate_layers(gui: viser.GuiApi, st: StaticScene) -> dict[str, viser.GuiCh
     return boxes
 
 
-def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiButtonHandle]:
+def populate_export(session: Tab, gui: viser.GuiApi) -> dict[str, viser.GuiButtonHandle]:
     from review import export
 
     buttons: dict[str, viser.GuiButtonHandle] = {}
@@ -65,7 +61,7 @@ def populate_export(session: Session, gui: viser.GuiApi) -> dict[str, viser.GuiB
     return buttons
 
 
-def download(session: Session, fmt: str) -> tuple[str, bytes] | None:
+def download(session: Tab, fmt: str) -> tuple[str, bytes] | None:
     from review import export
 
     try:

@@ -12,11 +12,11 @@ import pytest
 from typer.testing import CliRunner
 
 from aerial_common.frames import look_at
+from aerial_common.run.frames import read_frames_csv, read_frames_json
+from aerial_common.run.layout import STAGES, RunLayout
 from recon import pipeline
 from recon.cli import app
 from recon.config import ReconConfig, load_recon_config
-from recon.frames import read_frames_csv, read_frames_json
-from recon.layout import STAGES, RunLayout
 from tests.ros2_fixture import write_ros2_log
 from tests.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
 from tests.test_ingest import EXTRINSIC, H, K, W, body_pose, noise_jpeg, write_mission_log
@@ -443,31 +443,3 @@ def test_info_shows_topics_and_picks(ros2_log: Path, noise_log: Path) -> None:
 def test_default_config_file_matches_the_defaults() -> None:
     path = Path(__file__).resolve().parents[1] / "configs" / "recon.toml"
     assert load_recon_config(path) == ReconConfig() == load_recon_config(None)
-
-
-# --------------------------------------------------------------------------- export
-
-
-def test_export_writes_inside_the_run_and_refuses_escapes(
-    noise_log: Path, fast_config: Path, tmp_path: Path
-) -> None:
-    from review.records import DefectRecord
-    from review.store import DefectStore
-
-    out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
-    layout = RunLayout(out)
-    with DefectStore(layout.defects_db) as store:
-        store.add(DefectRecord("crack", 4, (1.0, 2.0, 3.0), (1.0, 0.0, 0.0), "approximate", note="<b>x</b>"))
-    r = recon("export", out, "--format", "json")
-    assert r.exit_code == 0, r.output
-    doc = json.loads((layout.exports_dir / "defects.json").read_text())
-    [d] = doc["defects"]
-    assert d["category"] == "crack" and d["position_m"] == [1.0, 2.0, 3.0] and d["note"] == "<b>x</b>"
-    r = recon("export", out, "--format", "html", "-o", "report.html")
-    assert r.exit_code == 0 and "&lt;b&gt;x&lt;/b&gt;" in (layout.exports_dir / "report.html").read_text()
-    r = recon("export", out, "--format", "csv", "-o", "../evil.csv")
-    assert r.exit_code == 2 and error_line(r).startswith("error: export file name")
-    assert not (out / "evil.csv").exists() and not (tmp_path / "evil.csv").exists()
-    r = recon("export", tmp_path / "nothing", "--format", "json")
-    assert r.exit_code == 2 and "not a recon run directory" in error_line(r)

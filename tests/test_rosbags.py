@@ -12,7 +12,7 @@ import pytest
 from aerial_common.errors import InputFileError
 from recon import logs
 from recon.ingest import IngestConfig, check_inputs, ingest
-from recon.layout import RunLayout
+from aerial_common.run.layout import RunLayout
 from recon.rosbag_writer import convert_log
 from tests.ros2_fixture import write_ros2_log
 from tests.test_ingest import EXTRINSIC, D, H, K, W, _ros2_inputs
@@ -101,7 +101,7 @@ def test_navsatfix_priors(tmp_path: Path) -> None:
     usable fix), NO_FIX fixes are ignored and counted, the run is georeferenced and positions-only."""
     from aerial_common import logcontract as lc
     from aerial_common.geodesy import site_to_wgs84
-    from recon.frame_geo import georeference
+    from aerial_common.run.frame_geo import georeference
     from recon.rosbag_writer import write_bag
     from tests.test_ingest import noise_jpeg
 

@@ -17,8 +17,8 @@ from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError, OutOfSpaceError
 from recon import pipeline
 from recon.config import ReconConfig
-from recon.frames import FrameRecord, read_frames_csv, read_frames_json, write_frames_csv, write_frames_json
-from recon.layout import RunLayout
+from aerial_common.run.frames import FrameRecord, read_frames_csv, read_frames_json, write_frames_csv, write_frames_json
+from aerial_common.run.layout import RunLayout
 from recon.report import summary_renderable
 from recon.verdicts import ChecksConfig, Verdict, judge
 

@@ -20,8 +20,8 @@ from aerial_common import logcontract as lc
 from aerial_common.geodesy import site_to_wgs84
 
 if TYPE_CHECKING:
-    from recon.frames import FrameRecord
-    from recon.layout import RunLayout
+    from aerial_common.run.frames import FrameRecord
+    from aerial_common.run.layout import RunLayout
 
 COLUMNS = ("lat_deg", "lon_deg", "ellipsoid_height_m", "source")
 
