@@ -17,7 +17,7 @@ from aerial_common.logcontract import Georeference, SiteInfo
 from flightsim.camera import Camera
 from flightsim.defects import Defect, inject_defects
 from flightsim.interfaces import BodyState, NavEstimate
-from flightsim.logwriter import McapLogWriter
+from flightsim.log.writer import McapLogWriter
 from flightsim.mission import MissionConfig
 from flightsim.mission_coverage import defect_views, mission_coverage
 from flightsim.planner import MissionPlan, plan_mission

@@ -20,7 +20,7 @@ from flightsim.coverage import CoverageConfig
 from flightsim.defects import DefectConfig
 from flightsim.eskf import EskfConfig
 from flightsim.imu import ImuConfig
-from flightsim.logwriter import LogRates
+from flightsim.log.writer import LogRates
 from flightsim.mpc import MpcConfig
 from flightsim.planner import PlannerConfig
 from flightsim.revisit import RevisitConfig

@@ -27,7 +27,7 @@ from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, body_from_cam, rot_z
 from flightsim.interfaces import BodyState, NavEstimate
-from flightsim.logwriter import LogRates, McapLogWriter
+from flightsim.log.writer import LogRates, McapLogWriter
 from recon import mcap_reader as mr
 from recon.frames import read_frames_json
 from recon.ingest import IngestConfig, describe_log, ingest

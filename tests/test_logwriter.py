@@ -1,4 +1,4 @@
-"""Tests of flightsim.logwriter against the log contract, read back through the MCAP decoders.
+"""Tests of flightsim.log.writer against the log contract, read back through the MCAP decoders.
 
 A synthetic 2-agent mission (circle trajectories, noisy JPEG frames, UWB ranges with latency, a small
 mesh, seeded defects) is written in tmp_path and checked by tests/logcheck.py, then values are compared
@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from aerial_common import logcontract as lc
 from aerial_common.frames import body_from_cam, rot_z
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
-from flightsim.logwriter import LogRates, McapLogWriter
+from flightsim.log.writer import LogRates, McapLogWriter
 from tests.logcheck import LogCheckError, check_log, read_messages
 
 # Anchor ids are the sensor's 0-based indices; the labels are the paper's names.

@@ -281,7 +281,7 @@ def test_truncated_log_completes_with_a_warning(fast_config: Path, tmp_path: Pat
 
 def test_no_image_topic(tmp_path: Path) -> None:
     from flightsim.interfaces import NavEstimate
-    from flightsim.logwriter import McapLogWriter
+    from flightsim.log.writer import McapLogWriter
     from tests.test_ingest import SITE
 
     path = tmp_path / "poses.mcap"

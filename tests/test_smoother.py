@@ -13,7 +13,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
-from flightsim.logwriter import LogRates, McapLogWriter
+from flightsim.log.writer import LogRates, McapLogWriter
 from recon.frames import read_frames_json
 from recon.ingest import IngestConfig, ingest
 from recon.layout import RunLayout

@@ -1,0 +1,1 @@
+"""The MCAP flight log: the writer of the log contract (docs/log-format.md)."""
