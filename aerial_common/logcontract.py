@@ -2,7 +2,7 @@
 
 Everything a reader needs to find and interpret a message lives here as constants and small dataclasses:
 topic names, schema names and encodings, frame ids, metadata and attachment names, the time base and the
-ROS 2 / JSON schema texts. No mcap import here (only flightsim/logwriter.py and the readers import mcap).
+ROS 2 / JSON schema texts. No mcap import here (only flightsim/log/writer.py and the readers import mcap).
 docs/log-format.md is the prose version of this module; keep the two in step.
 
 Conventions (see aerial_common.frames):

@@ -26,7 +26,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from flightsim.eskf import (  # noqa: E402
+from flightsim.estimation.eskf import (  # noqa: E402
     _XBA,
     _XBG,
     _XP,
@@ -39,9 +39,9 @@ from flightsim.eskf import (  # noqa: E402
     EskfConfig,
     discretise_van_loan,
 )  # fmt: skip
-from flightsim.imu import Imu, ImuConfig  # noqa: E402
 from flightsim.interfaces import BodyState, RangeMeasurement  # noqa: E402
-from flightsim.uwb import UwbConfig, UwbRanging  # noqa: E402
+from flightsim.sensors.imu import Imu, ImuConfig  # noqa: E402
+from flightsim.sensors.uwb import UwbConfig, UwbRanging  # noqa: E402
 
 DT = 0.01
 G = 9.81

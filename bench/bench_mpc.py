@@ -1,4 +1,5 @@
-"""Benchmark of the linear MPC's QP solve (flightsim.mpc) in closed loop, against baselines on the same QPs.
+"""Benchmark of the linear MPC's QP solve (flightsim.vehicle.mpc) in closed loop, against baselines on the
+same QPs.
 
 The controller flies the test double of tests/test_mpc.py (point mass, first-order attitude lag, thrust along
 body z) at 100 Hz through two scenarios: a 9 m circle at 1 m/s in a gusty wind (few active constraints) and
@@ -32,7 +33,7 @@ import osqp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for the test double in tests/
 
-from flightsim.mpc import LinearMpc, MpcConfig  # noqa: E402
+from flightsim.vehicle.mpc import LinearMpc, MpcConfig  # noqa: E402
 from tests.test_mpc import MASS_KG, CircleReference, HoldReference, PointMassDouble  # noqa: E402
 
 OK = {int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)}

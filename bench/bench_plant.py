@@ -1,9 +1,10 @@
 """Benchmark of the hexacopter plant, the attitude controller and the wind query.
 
 Prints two tables:
-1. cost: µs per plant step (flightsim.vehicle) against naive baselines run in the same process — the same
-   model written the straightforward way with numpy and scipy's Rotation and integrated by RK4 at the same
-   step, and `scipy.integrate.solve_ivp` (RK45) over each step; µs per attitude-controller update and per
+1. cost: µs per plant step (flightsim.vehicle.hexacopter) against naive baselines run in the same
+   process — the same model written the straightforward way with numpy and scipy's Rotation and integrated
+   by RK4 at the same step, and `scipy.integrate.solve_ivp` (RK45) over each step; µs per attitude-controller
+   update and per
    wind query; and the real-time factor of plant + attitude loop alone (500 plant steps and 100 controller
    updates per simulated second, one vehicle).
 2. accuracy: the closed-loop attitude manoeuvre (roll, pitch and yaw steps in a 5 m/s wind) integrated by
@@ -24,10 +25,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
-from flightsim.attitude import AttitudeConfig, AttitudeController
 from flightsim.interfaces import AttitudeCommand, BodyState
-from flightsim.vehicle import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
-from flightsim.wind import WindConfig, make_wind
+from flightsim.vehicle.attitude import AttitudeConfig, AttitudeController
+from flightsim.vehicle.hexacopter import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
+from flightsim.world.wind import WindConfig, make_wind
 
 CFG = VehicleConfig()
 ATT = AttitudeConfig()
@@ -35,7 +36,7 @@ WIND = np.array([5.0, -1.0, 0.3])
 
 
 class NaivePlant:
-    """The same physics as flightsim.vehicle, written plainly: numpy vectors, scipy Rotation, RK4."""
+    """The same physics as flightsim.vehicle.hexacopter, written plainly: numpy, scipy Rotation, RK4."""
 
     def __init__(self, cfg: VehicleConfig, y0: np.ndarray) -> None:
         self.cfg = cfg
@@ -192,7 +193,7 @@ def cost_table() -> None:
     print(f"Cost (dt = {dt * 1e3:g} ms, attitude loop {ATT.rate_hz:g} Hz; best of 3)")
     print(f"{'item':52s} {'µs/call':>10s} {'vs plant':>9s}")
     rows = [
-        ("plant step: flightsim.vehicle (midpoint, floats)", t_plant),
+        ("plant step: flightsim.vehicle.hexacopter (midpoint, floats)", t_plant),
         (f"  same, per substep of one {ATT.period_s * 1e3:g} ms call", t_plant_held),
         ("plant step: naive numpy + scipy Rotation, RK4", t_naive),
         ("plant step: naive model, solve_ivp RK45 per step", t_ivp),
@@ -219,7 +220,7 @@ def accuracy_table() -> None:
     print(f"reference solve_ivp DOP853 rtol 1e-10 ({t_ref:.1f} s). Errors: max over controller ticks.")
     print(f"{'integrator':44s} {'pos err m':>11s} {'att err deg':>12s} {'run s':>7s}")
     cases = [
-        (f"flightsim.vehicle dt = {dt * 1e3:g} ms", lambda dt=dt: _run_plant(dt, duration))
+        (f"flightsim.vehicle.hexacopter dt = {dt * 1e3:g} ms", lambda dt=dt: _run_plant(dt, duration))
         for dt in (0.001, 0.002, 0.005, 0.01)
     ]
     cases.append(("naive RK4 dt = 2 ms", lambda: _run_naive(0.002, duration)))

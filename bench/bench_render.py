@@ -5,7 +5,8 @@ Usage: python bench/bench_render.py [--frames N] [--preset white|textured]
 The process is pinned to one CPU core (os.sched_setaffinity) with OpenCV, OpenBLAS and OpenMP limited to
 one thread, and open3d casts with nthreads=1, so "one core" is literal. Both renderers cast the same rays
 with open3d; they differ in what happens after the cast:
-- ours (flightsim.camera): textures baked once per scene, per frame (u, v) from hit points + cv2.remap,
+- ours (flightsim.sensors.camera): textures baked once per scene, per frame (u, v) from hit points +
+  cv2.remap,
   Lambert shading with sun shadows, sensor model, JPEG;
 - naive baseline (the first prototype's approach): multi-octave 3-D value noise evaluated per pixel per
   frame at the hit points in numpy, flat per-part colours, Lambert shading, the same sensor model and JPEG.
@@ -28,10 +29,10 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from aerial_common.frames import RigidTransform, look_at  # noqa: E402
-from flightsim.camera import Camera, CameraConfig, StageTimer  # noqa: E402
-from flightsim.defects import DefectConfig, inject_defects  # noqa: E402
-from flightsim.scene import PART_GROUND, Scene, SceneConfig, build_scene  # noqa: E402
-from flightsim.structure import StructureConfig, build_turbine  # noqa: E402
+from flightsim.sensors.camera import Camera, CameraConfig, StageTimer  # noqa: E402
+from flightsim.world.defects import DefectConfig, inject_defects  # noqa: E402
+from flightsim.world.scene import PART_GROUND, Scene, SceneConfig, build_scene  # noqa: E402
+from flightsim.world.structure import StructureConfig, build_turbine  # noqa: E402
 
 
 def inspection_poses(structure, n: int) -> list[RigidTransform]:

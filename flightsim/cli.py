@@ -92,7 +92,7 @@ def revisit(
 def _revisit(cfg: Any, waypoints: Path, out: Path, plots: bool) -> None:
     from flightsim.flight_log import fly_revisit_and_log
     from flightsim.metrics import mission_metrics
-    from flightsim.revisit import load_revisit
+    from flightsim.planning.revisit import load_revisit
 
     load_revisit(waypoints, cfg.revisit)  # a malformed file fails before the output directory is made
     _prepare_out(out, cfg)
@@ -158,7 +158,7 @@ def _progress_bar(description: str) -> Iterator[Any]:
 @contextmanager
 def _naming(config: Path) -> Iterator[None]:
     """Planning and mission-check errors name the mission file they come from."""
-    from flightsim.planner import PlanningError
+    from flightsim.planning.planner import PlanningError
     from flightsim.simulate import MissionCheckError
 
     try:
@@ -247,8 +247,8 @@ def plan(
 ) -> None:
     """Plan a mission (C-CPP) without flying it and print slices, agents and flight times."""
     from flightsim.mission import load_mission
-    from flightsim.planner import plan_mission
-    from flightsim.structure import build_turbine
+    from flightsim.planning.planner import plan_mission
+    from flightsim.world.structure import build_turbine
 
     cfg = load_mission(config)
     with _naming(config):

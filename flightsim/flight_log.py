@@ -14,17 +14,17 @@ import numpy as np
 
 from aerial_common.frames import RigidTransform, Rotation
 from aerial_common.logcontract import Georeference, SiteInfo
-from flightsim.camera import Camera
-from flightsim.defects import Defect, inject_defects
 from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.log.writer import McapLogWriter
 from flightsim.mission import MissionConfig
 from flightsim.mission_coverage import defect_views, mission_coverage
-from flightsim.planner import MissionPlan, plan_mission
-from flightsim.revisit import RevisitPlan, load_revisit, plan_revisit
-from flightsim.scene import Scene, build_scene
+from flightsim.planning.planner import MissionPlan, plan_mission
+from flightsim.planning.revisit import RevisitPlan, load_revisit, plan_revisit
+from flightsim.sensors.camera import Camera
 from flightsim.simulate import AgentRun, FrameGate, SimulationResult, simulate
-from flightsim.structure import Structure, build_turbine
+from flightsim.world.defects import Defect, inject_defects
+from flightsim.world.scene import Scene, build_scene
+from flightsim.world.structure import Structure, build_turbine
 
 SIMULATOR = "flightsim 0.1"
 

@@ -13,22 +13,22 @@ from pathlib import Path
 from typing import Any
 
 from aerial_common.config import load_config, spec
-from flightsim.attitude import AttitudeConfig
-from flightsim.baro import BaroConfig
-from flightsim.camera import CameraConfig
-from flightsim.coverage import CoverageConfig
-from flightsim.defects import DefectConfig
-from flightsim.eskf import EskfConfig
-from flightsim.imu import ImuConfig
+from flightsim.estimation.eskf import EskfConfig
 from flightsim.log.writer import LogRates
-from flightsim.mpc import MpcConfig
-from flightsim.planner import PlannerConfig
-from flightsim.revisit import RevisitConfig
-from flightsim.scene import SceneConfig
-from flightsim.structure import StructureConfig
-from flightsim.uwb import UwbConfig
-from flightsim.vehicle import VehicleConfig
-from flightsim.wind import WindConfig
+from flightsim.planning.coverage import CoverageConfig
+from flightsim.planning.planner import PlannerConfig
+from flightsim.planning.revisit import RevisitConfig
+from flightsim.sensors.baro import BaroConfig
+from flightsim.sensors.camera import CameraConfig
+from flightsim.sensors.imu import ImuConfig
+from flightsim.sensors.uwb import UwbConfig
+from flightsim.vehicle.attitude import AttitudeConfig
+from flightsim.vehicle.hexacopter import VehicleConfig
+from flightsim.vehicle.mpc import MpcConfig
+from flightsim.world.defects import DefectConfig
+from flightsim.world.scene import SceneConfig
+from flightsim.world.structure import StructureConfig
+from flightsim.world.wind import WindConfig
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from flightsim.camera import Camera
-from flightsim.coverage import (
+from flightsim.planning.coverage import (
     CoverageConfig,
     PinholeIntrinsics,
     SurfaceSamples,
@@ -16,9 +15,10 @@ from flightsim.coverage import (
     planned_camera_poses,
     sample_inspected_surface,
 )
-from flightsim.defects import Defect
-from flightsim.planner import MissionPlan
-from flightsim.structure import Structure
+from flightsim.planning.planner import MissionPlan
+from flightsim.sensors.camera import Camera
+from flightsim.world.defects import Defect
+from flightsim.world.structure import Structure
 
 
 def intrinsics_of(camera: Camera) -> PinholeIntrinsics:

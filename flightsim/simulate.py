@@ -20,19 +20,19 @@ from numpy.typing import NDArray
 
 from aerial_common.errors import UserError
 from aerial_common.frames import rot_z, yaw_of
-from flightsim.attitude import AttitudeController
-from flightsim.baro import Barometer
-from flightsim.eskf import Eskf, with_imu_noise
-from flightsim.imu import Imu
+from flightsim.estimation.eskf import Eskf, with_imu_noise
 from flightsim.interfaces import AttitudeCommand, BodyState, LogSink, NavEstimate, NullSink, WindField
 from flightsim.mission import MissionConfig
-from flightsim.mpc import LinearMpc
-from flightsim.planner import AgentPlan, MissionPlan, plan_mission
-from flightsim.structure import Structure, build_turbine
-from flightsim.trajectory import TrajectorySamples
-from flightsim.uwb import UwbRanging
-from flightsim.vehicle import Hexacopter
-from flightsim.wind import make_wind
+from flightsim.planning.planner import AgentPlan, MissionPlan, plan_mission
+from flightsim.planning.trajectory import TrajectorySamples
+from flightsim.sensors.baro import Barometer
+from flightsim.sensors.imu import Imu
+from flightsim.sensors.uwb import UwbRanging
+from flightsim.vehicle.attitude import AttitudeController
+from flightsim.vehicle.hexacopter import Hexacopter
+from flightsim.vehicle.mpc import LinearMpc
+from flightsim.world.structure import Structure, build_turbine
+from flightsim.world.wind import make_wind
 
 F64 = NDArray[np.float64]
 

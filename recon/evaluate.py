@@ -25,10 +25,10 @@ Definitions (site frame, z up, metres; thresholds t, default 2, 5, 10 cm):
 - Bands and parts. A reconstructed point belongs to the band / part of its closest true surface point; a
   truth sample to its own. The "foundation" band is the foundation part (the concrete plinth, 0.6 m high,
   its top included), plus anything below the first band edge; the other bands are z slices
-  [edge_i, edge_i+1) and [last edge, ∞). Parts come from `flightsim.structure` when the truth mesh is the
-  default simulated turbine (matched vertex by vertex); otherwise only bands are reported.
+  [edge_i, edge_i+1) and [last edge, ∞). Parts come from `flightsim.world.structure` when the truth mesh is
+  the default simulated turbine (matched vertex by vertex); otherwise only bands are reported.
 
-Texture classes (my reading of flightsim/appearance.py, "white" look; the rule `band_texture`):
+Texture classes (my reading of flightsim/world/appearance.py, "white" look; the rule `band_texture`):
 - "textured": the foundation (paint_concrete: 9 % multi-scale mottling, 5 % texel noise, aggregate specks,
   formwork lines) and the splash zone just above it (soil splash of up to 25 % darkening decaying with
   e-folding height 0.35 m: above ~1.0 m over the foundation, i.e. z ≈ 1.6 m, it is weaker than the paint
@@ -124,9 +124,9 @@ def load_truth_mesh(path: Path) -> tuple[trimesh.Trimesh, NDArray[np.int64] | No
 
 
 def structure_parts(mesh: trimesh.Trimesh) -> NDArray[np.int64] | None:
-    """Per-face part ids (flightsim.structure PART_*) when `mesh` is, vertex for vertex, the default
+    """Per-face part ids (flightsim.world.structure PART_*) when `mesh` is, vertex for vertex, the default
     simulated turbine (the log stores the mesh without part ids); None otherwise."""
-    from flightsim.structure import StructureConfig, build_turbine
+    from flightsim.world.structure import StructureConfig, build_turbine
 
     ref = build_turbine(StructureConfig())
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
@@ -139,7 +139,7 @@ def structure_parts(mesh: trimesh.Trimesh) -> NDArray[np.int64] | None:
 
 
 def part_names(parts: NDArray[np.int64] | None) -> dict[int, str]:
-    from flightsim.structure import PART_NAMES
+    from flightsim.world.structure import PART_NAMES
 
     if parts is None:
         return {}
@@ -165,7 +165,7 @@ def sample_surface_stratified(
 def band_index(z_m: F64, part: NDArray[np.int64], edges_m: Sequence[float]) -> NDArray[np.int64]:
     """0 = foundation (the foundation part, or below the first edge); k ≥ 1 = [edge_k-1, edge_k), the last
     band open above."""
-    from flightsim.structure import PART_FOUNDATION
+    from flightsim.world.structure import PART_FOUNDATION
 
     b = np.searchsorted(np.asarray(edges_m, dtype=float), z_m, side="right").astype(np.int64)
     b[part == PART_FOUNDATION] = 0

@@ -7,9 +7,9 @@ import dataclasses
 
 import numpy as np
 
-from flightsim.baro import BaroConfig, Barometer
 from flightsim.interfaces import BodyState
 from flightsim.mission import load_mission
+from flightsim.sensors.baro import BaroConfig, Barometer
 from flightsim.simulate import simulate
 from tests.test_mission import _tiny
 

@@ -11,9 +11,9 @@ import pytest
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
 from aerial_common.frames import RigidTransform, body_from_cam, look_at
-from flightsim.camera import Camera, CameraConfig, decode_jpeg
-from flightsim.scene import NO_HIT, PART_GROUND, SceneConfig, build_scene
-from flightsim.structure import PART_TOWER, StructureConfig, build_turbine
+from flightsim.sensors.camera import Camera, CameraConfig, decode_jpeg
+from flightsim.world.scene import NO_HIT, PART_GROUND, SceneConfig, build_scene
+from flightsim.world.structure import PART_TOWER, StructureConfig, build_turbine
 
 DISTORTIONS = [(0.0, 0.0), (-0.18, 0.06)]
 

@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from aerial_common.frames import RigidTransform, body_from_cam, look_at
-from flightsim.coverage import (
+from flightsim.planning.coverage import (
     CoverageConfig,
     PinholeIntrinsics,
     camera_poses_from_reference,
@@ -19,9 +19,9 @@ from flightsim.coverage import (
     planned_camera_poses,
     sample_inspected_surface,
 )
-from flightsim.planner import PlannerConfig, plan_mission
-from flightsim.structure import PART_TOWER, Structure, StructureConfig, build_turbine
-from flightsim.trajectory import SmoothTrajectory
+from flightsim.planning.planner import PlannerConfig, plan_mission
+from flightsim.planning.trajectory import SmoothTrajectory
+from flightsim.world.structure import PART_TOWER, Structure, StructureConfig, build_turbine
 
 R, D = 1.0, 10.0  # cylinder radius, camera distance from its axis
 BAND = (-0.1, 0.1)  # thin band at the camera's height: rays are horizontal to within 0.6°

@@ -12,8 +12,8 @@ import pytest
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
 from aerial_common.frames import look_at
-from flightsim.camera import Camera, CameraConfig
-from flightsim.defects import (
+from flightsim.sensors.camera import Camera, CameraConfig
+from flightsim.world.defects import (
     CATEGORIES,
     Defect,
     DefectConfig,
@@ -22,8 +22,8 @@ from flightsim.defects import (
     decal,
     inject_defects,
 )
-from flightsim.scene import SceneConfig, build_scene
-from flightsim.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
+from flightsim.world.scene import SceneConfig, build_scene
+from flightsim.world.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def defects(structure):
 
 def test_blade_frames_invert_the_structure_builder(structure):
     cfg = structure.config
-    n_section = 24  # as flightsim.structure._blade builds it
+    n_section = 24  # as flightsim.world.structure._blade builds it
     heading = math.radians(cfg.rotor_heading_deg)
     for k in range(3):
         idx = np.unique(structure.mesh.faces[structure.face_part == PART_BLADE + k])

@@ -13,7 +13,7 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from aerial_common.frames import yaw_of
-from flightsim.eskf import (
+from flightsim.estimation.eskf import (
     BA_,
     BG_,
     TH_,
@@ -25,9 +25,9 @@ from flightsim.eskf import (
     discretise_van_loan,
     exp_so3,
 )
-from flightsim.imu import Imu, ImuConfig
 from flightsim.interfaces import BodyState, ImuSample, RangeMeasurement
-from flightsim.uwb import UwbConfig, UwbRanging
+from flightsim.sensors.imu import Imu, ImuConfig
+from flightsim.sensors.uwb import UwbConfig, UwbRanging
 
 G = 9.81
 DT = 0.01
@@ -508,7 +508,7 @@ def test_duplicate_imu_sample_is_ignored() -> None:
 
 
 def test_config_helper_copies_imu_noise() -> None:
-    from flightsim.eskf import with_imu_noise
+    from flightsim.estimation.eskf import with_imu_noise
 
     imu = replace(ImuConfig(), accel_noise_density=0.01, rate_hz=200.0)
     cfg = with_imu_noise(EskfConfig(), imu)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from flightsim.structure import StructureConfig, build_turbine
+from flightsim.world.structure import StructureConfig, build_turbine
 from recon import evaluate as ev
 from recon.frames import FrameRecord, write_frames_json
 from recon.layout import RunLayout

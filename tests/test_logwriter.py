@@ -42,7 +42,7 @@ SITE = lc.SiteInfo(
 )
 K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
 D = np.array([0.01, -0.02, 0.0, 0.0, 0.001])
-DEFECTS = [  # as flightsim.defects.Defect.to_dict() makes them: the contract keys plus extra ones
+DEFECTS = [  # as flightsim.world.defects.Defect.to_dict() makes them: the contract keys plus extra ones
     {"id": "D1", "category": "crack", "severity": 4, "position_m": [13.0, -0.8, 20.0],
      "normal": [0.0, -1.0, 0.0], "extent_m": 0.4, "part": "tower", "part_id": 1, "look_seed": 11},
     {"id": "D2", "category": "erosion", "severity": 2, "position_m": [14.1, 1.5, 50.0],

@@ -127,10 +127,10 @@ def test_fly_writes_a_log_that_reads_back(tmp_path):
 def test_every_defect_of_the_sample_is_seen_by_two_frames():
     """Ground truth of the shipped sample: each injected defect is in view (distance, incidence, GSD, not
     occluded) of at least two logged frames, computed from the true poses at the image stamps."""
-    from flightsim.camera import Camera
-    from flightsim.defects import Defect
     from flightsim.mission_coverage import defect_views
-    from flightsim.structure import build_turbine
+    from flightsim.sensors.camera import Camera
+    from flightsim.world.defects import Defect
+    from flightsim.world.structure import build_turbine
     from tests.logcheck import check_log, read_messages
 
     cfg = load_mission(ROOT / "configs" / "sample.toml")

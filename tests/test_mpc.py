@@ -1,4 +1,5 @@
-"""Tests of the linear MPC position controller (flightsim.mpc) in closed loop with a small test double.
+"""Tests of the linear MPC position controller (flightsim.vehicle.mpc) in closed loop with a small test
+double.
 
 The double is nonlinear where it matters for the controller: a point mass whose thrust acts along the body z
 axis of R = Rz(ψ) Ry(θ) Rx(φ) (aerial_common.frames), roll/pitch/yaw following their commands through
@@ -17,7 +18,7 @@ import pytest
 
 from aerial_common.frames import rotation_from_rpy, wrap_angle
 from flightsim.interfaces import AttitudeCommand, NavEstimate, TrajectoryPoint
-from flightsim.mpc import LinearMpc, MpcConfig, discretise, hover_model
+from flightsim.vehicle.mpc import LinearMpc, MpcConfig, discretise, hover_model
 
 MASS_KG = 3.42
 G = 9.81
@@ -428,8 +429,8 @@ def test_holds_position_in_wind_with_the_hexacopter_and_attitude_loop() -> None:
     """Extra: the project's hexacopter and attitude controller in place of the double (ground-truth state as
     the estimate). The MPC keeps FACTS' attitude model (τ 0.26 s, gain 0.75–0.78) although this attitude loop
     is faster with unit gain: the attitude disturbances absorb the mismatch."""
-    vehicle = pytest.importorskip("flightsim.vehicle")
-    attitude = pytest.importorskip("flightsim.attitude")
+    vehicle = pytest.importorskip("flightsim.vehicle.hexacopter")
+    attitude = pytest.importorskip("flightsim.vehicle.attitude")
     from flightsim.interfaces import BodyState
 
     vcfg = vehicle.VehicleConfig()
@@ -455,7 +456,7 @@ def test_holds_position_in_wind_with_the_hexacopter_and_attitude_loop() -> None:
 
 def test_fast_euler_extraction_matches_frames() -> None:
     from aerial_common.frames import rpy_from_rotation
-    from flightsim.mpc import _rpy
+    from flightsim.vehicle.mpc import _rpy
 
     rng = np.random.default_rng(11)
     for roll, pitch, yaw in rng.uniform([-1.0, -1.2, -math.pi], [1.0, 1.2, math.pi], (50, 3)):
@@ -467,8 +468,8 @@ def test_reference_tabulated_on_the_loop_grid_matches_direct_sampling() -> None:
     """The simulator hands the MPC its reference tabulated on the loop's tick (flightsim.simulate): at the
     horizon's sample times that must give what evaluating the trajectory gives, after the end too (the
     landing descent), and times off the grid must fall back to evaluation."""
+    from flightsim.planning.trajectory import SmoothTrajectory
     from flightsim.simulate import _ShiftedReference
-    from flightsim.trajectory import SmoothTrajectory
 
     traj = SmoothTrajectory(
         [0.0, 4.0, 9.0, 12.0],

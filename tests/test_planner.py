@@ -10,7 +10,7 @@ import trimesh
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError, UserError
-from flightsim.planner import (
+from flightsim.planning.planner import (
     MissionPlan,
     PlannerConfig,
     PlanningError,
@@ -21,8 +21,8 @@ from flightsim.planner import (
     slice_spacing_m,
     slice_structure,
 )
-from flightsim.structure import Structure, StructureConfig, build_turbine
-from flightsim.trajectory import SmoothTrajectory
+from flightsim.planning.trajectory import SmoothTrajectory
+from flightsim.world.structure import Structure, StructureConfig, build_turbine
 
 TOWER = PlannerConfig()  # the paper's tower mission: 2 agents, Ω 7 m, 1 m/s, 8 -> 24 m
 BLADE = PlannerConfig(safety_distance_m=9.0, speed_mps=1.2, z_start_m=30.0, z_end_m=45.0, n_agents=1)

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from aerial_common.errors import InputFileError, UserError
 from aerial_common.frames import look_at
-from flightsim.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
+from flightsim.world.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
 from recon.frames import FrameRecord, write_frames_json
 from recon.layout import RunLayout
 from review.surface import Surface, SurfaceConfig, TriangleMesh, pixel_ray

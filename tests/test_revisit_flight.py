@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 
 from aerial_common.frames import RigidTransform, Rotation
 from flightsim.cli import app
-from flightsim.defects import inject_defects
 from flightsim.mission import load_mission
-from flightsim.revisit import RevisitError, inside_structure, load_revisit, plan_revisit
-from flightsim.structure import build_turbine
+from flightsim.planning.revisit import RevisitError, inside_structure, load_revisit, plan_revisit
+from flightsim.world.defects import inject_defects
+from flightsim.world.structure import build_turbine
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -101,7 +101,7 @@ def _true_defect_waypoints(cfg_path: Path, count: int) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------ the flight
 def test_revisit_flight_holds_on_the_waypoints_and_its_frames_see_the_defects(tmp_path):
-    from flightsim.camera import Camera
+    from flightsim.sensors.camera import Camera
     from tests.logcheck import check_log, read_messages
 
     cfg_path = _config(tmp_path)

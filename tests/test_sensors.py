@@ -11,9 +11,9 @@ import pytest
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
 from aerial_common.frames import rotation_from_rpy
-from flightsim.imu import Imu, ImuConfig
 from flightsim.interfaces import BodyState
-from flightsim.uwb import PAPER_ANCHORS_M, UwbConfig, UwbRanging
+from flightsim.sensors.imu import Imu, ImuConfig
+from flightsim.sensors.uwb import PAPER_ANCHORS_M, UwbConfig, UwbRanging
 
 G = 9.81
 

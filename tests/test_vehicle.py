@@ -9,14 +9,14 @@ import pytest
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
-from flightsim.attitude import (
+from flightsim.interfaces import AttitudeCommand, BodyState
+from flightsim.vehicle.attitude import (
     AttitudeConfig,
     AttitudeController,
     identify_attitude_response,
     simulate_attitude_step,
 )
-from flightsim.interfaces import AttitudeCommand, BodyState
-from flightsim.vehicle import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
+from flightsim.vehicle.hexacopter import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
 
 CFG = VehicleConfig()
 G = CFG.gravity_mps2

@@ -11,7 +11,7 @@ from scipy.signal import tf2ss, welch
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
-from flightsim.wind import (
+from flightsim.world.wind import (
     FT_M,
     KT_MPS,
     CalmWind,

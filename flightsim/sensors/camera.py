@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from aerial_common.config import spec
 from aerial_common.frames import RigidTransform, body_from_cam
-from flightsim.scene import Scene, StageTimer
+from flightsim.world.scene import Scene, StageTimer
 
 __all__ = ["Camera", "CameraConfig", "RenderResult", "StageTimer", "decode_jpeg"]
 

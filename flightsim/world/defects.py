@@ -32,8 +32,8 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.logcontract import DefectTruth
-from flightsim.appearance import value_noise
-from flightsim.structure import PART_BLADE, PART_NAMES, PART_TOWER, Structure
+from flightsim.world.appearance import value_noise
+from flightsim.world.structure import PART_BLADE, PART_NAMES, PART_TOWER, Structure
 
 Category = Literal["crack", "erosion", "corrosion", "coating_loss", "lightning"]
 CATEGORIES: tuple[str, ...] = ("crack", "erosion", "corrosion", "coating_loss", "lightning")
@@ -136,7 +136,7 @@ def blade_local_coords(structure: Structure, k: int, points_m: NDArray[np.float6
 
 def blade_frame(structure: Structure, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """world_from_local rotation (3x3) and translation of blade k's local frame (span along local −z,
-    chord along (sin pitch, cos pitch, 0)), as in flightsim.structure.build_turbine."""
+    chord along (sin pitch, cos pitch, 0)), as in flightsim.world.structure.build_turbine."""
     cfg = structure.config
     h = np.deg2rad(cfg.rotor_heading_deg)
     axis = np.array([np.cos(h), np.sin(h), 0.0])

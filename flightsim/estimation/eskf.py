@@ -96,8 +96,8 @@ from scipy.optimize import least_squares
 
 from aerial_common.config import spec
 from aerial_common.frames import rotation_from_rpy
-from flightsim.imu import ImuConfig
 from flightsim.interfaces import HeightMeasurement, ImuSample, NavEstimate, RangeMeasurement
+from flightsim.sensors.imu import ImuConfig
 
 F64 = NDArray[np.float64]
 

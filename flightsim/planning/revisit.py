@@ -45,8 +45,7 @@ from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, Rotation, rot_z
 from aerial_common.solids import inside_parts
-from flightsim.camera import Camera
-from flightsim.planner import (
+from flightsim.planning.planner import (
     AgentPlan,
     MissionPlan,
     _Clearance,
@@ -55,8 +54,9 @@ from flightsim.planner import (
     _trajectories,
     slice_spacing_m,
 )
-from flightsim.structure import Structure
-from flightsim.uwb import UwbRanging
+from flightsim.sensors.camera import Camera
+from flightsim.sensors.uwb import UwbRanging
+from flightsim.world.structure import Structure
 
 if TYPE_CHECKING:  # flightsim.mission composes RevisitConfig into the mission schema
     from flightsim.mission import MissionConfig

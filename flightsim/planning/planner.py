@@ -23,7 +23,8 @@ Algorithm (docs/planner.md has the full account and the figures of the paper's t
    inspection point (agents sharing a column start together), inspection, transit back, vertical landing.
    Transit legs are straight where they keep `transit_clearance_ratio`·Ω from the mesh, otherwise they
    follow the offset contour until the straight line is clear. Yaw faces the nearest structure point.
-6. The knots are timed at the leg speeds and smoothed into a C2 `SmoothTrajectory` (flightsim/trajectory.py).
+6. The knots are timed at the leg speeds and smoothed into a C2 `SmoothTrajectory`
+   (flightsim/planning/trajectory.py).
 7. Flight time is checked against the budget: over it, a PlanningError says how many agents would be
    needed, unless `auto_reassign`, which adds agents and records it in `MissionPlan.notes`.
 """
@@ -43,8 +44,8 @@ from scipy.spatial import cKDTree
 
 from aerial_common.config import spec
 from aerial_common.errors import ConfigError, UserError
-from flightsim.structure import PART_NAMES, Structure
-from flightsim.trajectory import SmoothTrajectory
+from flightsim.planning.trajectory import SmoothTrajectory
+from flightsim.world.structure import PART_NAMES, Structure
 
 F64 = NDArray[np.float64]
 

@@ -38,7 +38,7 @@ from scipy.optimize import curve_fit
 
 from aerial_common.config import spec
 from flightsim.interfaces import AttitudeCommand, BodyState
-from flightsim.vehicle import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
+from flightsim.vehicle.hexacopter import Hexacopter, VehicleConfig, allocation_matrix, hover_rotor_speed
 
 F64 = NDArray[np.float64]
 

@@ -154,7 +154,7 @@ PRESETS: dict[str, WindParams] = {
 class WindConfig:
     """A named preset plus optional overrides (None keeps the preset's value)."""
 
-    preset: PresetName = spec("calm", doc="calm | light | moderate | gusty (see flightsim.wind)")
+    preset: PresetName = spec("calm", doc="calm | light | moderate | gusty (see flightsim.world.wind)")
     mean_speed_mps: float | None = spec(None, lo=0.0, hi=40.0, doc="mean wind at ref_height_m")
     toward_deg: float | None = spec(
         None, lo=-360.0, hi=360.0, doc="azimuth the wind blows toward, CCW from +x"

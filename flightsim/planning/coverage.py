@@ -29,10 +29,10 @@ from numpy.typing import ArrayLike, NDArray
 from aerial_common.config import spec
 from aerial_common.frames import RigidTransform
 from flightsim.interfaces import Reference
-from flightsim.structure import Structure
+from flightsim.world.structure import Structure
 
 if TYPE_CHECKING:
-    from flightsim.planner import MissionPlan
+    from flightsim.planning.planner import MissionPlan
 
 F64 = NDArray[np.float64]
 GRAVITY_MPS2 = 9.80665

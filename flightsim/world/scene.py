@@ -35,9 +35,9 @@ import trimesh
 from numpy.typing import NDArray
 
 from aerial_common.config import spec
-from flightsim import appearance as ap
-from flightsim.defects import Defect, blade_frame, decal
-from flightsim.structure import (
+from flightsim.world import appearance as ap
+from flightsim.world.defects import Defect, blade_frame, decal
+from flightsim.world.structure import (
     PART_BLADE,
     PART_FOUNDATION,
     PART_HUB,

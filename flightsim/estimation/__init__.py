@@ -1,0 +1,1 @@
+"""State estimation: the UWB-inertial error-state EKF."""

@@ -1,0 +1,1 @@
+"""Sensors on the vehicle: IMU, UWB ranging, barometer and camera."""

@@ -1,0 +1,1 @@
+"""The vehicle and its flight control: hexacopter dynamics, attitude loop, MPC position controller."""
