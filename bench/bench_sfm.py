@@ -1,7 +1,7 @@
 """Benchmark of the SfM stage (recon.sfm) against pycolmap's plain path, and of CLAHE's effect on SIFT.
 
-Part 1 — SfM. Keyframes are rendered (tests/synthetic_scene.py, 640x480, ray cast) along a helix around
-a textured tower, N frames per turn at a constant pitch (1.5 m per turn); the runs take the first
+Part 1 — SfM. Keyframes are rendered (tests/fixtures/synthetic_scene.py, 640x480, ray cast) along a helix
+around a textured tower, N frames per turn at a constant pitch (1.5 m per turn); the runs take the first
 k·N frames (k turns) for each k of `--scales` (default N, 2N, 4N): a mission k times as long. The
 camera-centre priors are the true centres plus Gaussian noise (σ per axis, default 0.3 m).
 On the same images, in the same run:
@@ -54,7 +54,7 @@ from recon import colmap  # noqa: E402
 from recon.enhance import EnhanceConfig, enhance_frames  # noqa: E402
 from recon.frames import image_name  # noqa: E402
 from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm  # noqa: E402
-from tests.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
+from tests.fixtures.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
 
 STEPS = ("extract", "match", "mapping", "triangulate", "mapping BA", "align/final BA", "total")
 

@@ -21,7 +21,7 @@ from recon.depth import DepthConfig, pixel_rays
 from recon.frames import FrameRecord
 from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig
-from tests.synthetic_scene import helix_poses, make_scene, render_dataset
+from tests.fixtures.synthetic_scene import helix_poses, make_scene, render_dataset
 
 W, H = 320, 240
 

@@ -14,7 +14,7 @@ import pytest
 from aerial_common.frames import look_at
 from recon import depth as dm
 from recon.depth import DepthConfig
-from tests.synthetic_scene import TOWER_XY_M, helix_poses, make_scene, pinhole_K
+from tests.fixtures.synthetic_scene import TOWER_XY_M, helix_poses, make_scene, pinhole_K
 
 W, H = 320, 240
 

@@ -13,7 +13,7 @@ import pytest
 from aerial_common.errors import InputFileError
 from recon.enhance import MANIFEST, EnhanceConfig, enhance_frames, enhance_image
 from recon.frames import FrameRecord
-from tests.synthetic_scene import noise_texture
+from tests.fixtures.synthetic_scene import noise_texture
 
 
 def _white_texture(

@@ -34,7 +34,7 @@ from recon.ingest import IngestConfig, describe_log, ingest
 from recon.layout import RunLayout
 from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
 from recon.sources import plan_sources
-from tests.ros2_fixture import split_extrinsic, write_ros2_log
+from tests.fixtures.ros2_log import split_extrinsic, write_ros2_log
 
 ANCHORS = {0: (0.0, 0.0, 0.0), 1: (26.1, 0.0, 0.0), 2: (6.6, 24.8, 0.0), 3: (19.5, 18.2, 0.0)}
 SITE = lc.SiteInfo(anchors_m=ANCHORS, mission="ingest-test", seed=1, simulator="test")

@@ -14,7 +14,7 @@ from aerial_common.errors import ConfigError
 from aerial_common.frames import RigidTransform, Rotation, look_at
 from recon.frames import FrameRecord
 from recon.keyframes import KeyframeConfig, narrow_fov_rad, select_by_pose, select_keyframes, thresholds
-from tests.synthetic_scene import noise_texture
+from tests.fixtures.synthetic_scene import noise_texture
 
 W, H, F = 320, 240, 250.0
 K = np.array([[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]])

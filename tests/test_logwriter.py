@@ -1,8 +1,8 @@
 """Tests of flightsim.log.writer against the log contract, read back through the MCAP decoders.
 
 A synthetic 2-agent mission (circle trajectories, noisy JPEG frames, UWB ranges with latency, a small
-mesh, seeded defects) is written in tmp_path and checked by tests/logcheck.py, then values are compared
-with what went in.
+mesh, seeded defects) is written in tmp_path and checked by tests/fixtures/logcheck.py, then values are
+compared with what went in.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from aerial_common import logcontract as lc
 from aerial_common.frames import body_from_cam, rot_z
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
 from flightsim.log.writer import LogRates, McapLogWriter
-from tests.logcheck import LogCheckError, check_log, read_messages
+from tests.fixtures.logcheck import LogCheckError, check_log, read_messages
 
 # Anchor ids are the sensor's 0-based indices; the labels are the paper's names.
 ANCHORS = {

@@ -110,7 +110,7 @@ def test_same_seed_same_flight_other_seed_differs(tmp_path):
 
 
 def test_fly_writes_a_log_that_reads_back(tmp_path):
-    from tests.logcheck import check_log
+    from tests.fixtures.logcheck import check_log
 
     out = tmp_path / "out"
     res = runner.invoke(app, ["fly", str(_tiny(tmp_path)), "-o", str(out), "--no-plots"])
@@ -131,7 +131,7 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames():
     from flightsim.sensors.camera import Camera
     from flightsim.world.defects import Defect
     from flightsim.world.structure import build_turbine
-    from tests.logcheck import check_log, read_messages
+    from tests.fixtures.logcheck import check_log, read_messages
 
     cfg = load_mission(ROOT / "configs" / "sample.toml")
     summary = check_log(SAMPLE)

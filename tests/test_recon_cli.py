@@ -17,8 +17,8 @@ from recon.cli import app
 from recon.config import ReconConfig, load_recon_config
 from recon.frames import read_frames_csv, read_frames_json
 from recon.layout import STAGES, RunLayout
-from tests.ros2_fixture import write_ros2_log
-from tests.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
+from tests.fixtures.ros2_log import write_ros2_log
+from tests.fixtures.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
 from tests.test_ingest import EXTRINSIC, H, K, W, body_pose, noise_jpeg, write_mission_log
 
 runner = CliRunner()

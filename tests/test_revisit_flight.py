@@ -102,7 +102,7 @@ def _true_defect_waypoints(cfg_path: Path, count: int) -> list[dict]:
 # ------------------------------------------------------------------------------------------ the flight
 def test_revisit_flight_holds_on_the_waypoints_and_its_frames_see_the_defects(tmp_path):
     from flightsim.sensors.camera import Camera
-    from tests.logcheck import check_log, read_messages
+    from tests.fixtures.logcheck import check_log, read_messages
 
     cfg_path = _config(tmp_path)
     wps = _true_defect_waypoints(cfg_path, 2)

@@ -24,7 +24,7 @@ from recon.frames import (
     write_frames_json,
 )
 from recon.sfm import SfmConfig, pose_errors, run_sfm, sequential_pairs, spatial_radius_m
-from tests.synthetic_scene import TOWER_XY_M, perturb_pose, render_dataset
+from tests.fixtures.synthetic_scene import TOWER_XY_M, perturb_pose, render_dataset
 
 FAST = dict(sift_max_num_features=1500, num_threads=2, seed=0)
 
