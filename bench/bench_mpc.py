@@ -1,11 +1,11 @@
 """Benchmark of the linear MPC's QP solve (flightsim.vehicle.mpc) in closed loop, against baselines on the
 same QPs.
 
-The controller flies the test double of tests/test_mpc.py (point mass, first-order attitude lag, thrust along
-body z) at 100 Hz through two scenarios: a 9 m circle at 1 m/s in a gusty wind (few active constraints) and
-a train of 5 m position steps (tilt bounds active). At every step the QP the controller just solved
-(`LinearMpc.last_qp()`) is solved again by two baselines, timed in the same step so machine load hits all
-three alike:
+The controller flies the test double of tests/fixtures/mpc_double.py (point mass, first-order attitude lag,
+thrust along body z) at 100 Hz through two scenarios: a 9 m circle at 1 m/s in a gusty wind (few active
+constraints) and a train of 5 m position steps (tilt bounds active). At every step the QP the controller just
+solved (`LinearMpc.last_qp()`) is solved again by two baselines, timed in the same step so machine load hits
+all three alike:
 
 - "set up every step, cold": a fresh OSQP object per step (setup + factorisation + solve, no warm start), as
   a naive implementation would do;
@@ -16,25 +16,21 @@ median and 99th percentile per step, the mean OSQP iterations, and the largest d
 input of the baselines and ours (all three should agree to the solver tolerance). The last rows give the
 whole `update()` call (reference sampling, observer, targets, QP, command).
 
-Run: `.venv/bin/python bench/bench_mpc.py [--steps N]`. Timings on shared machines vary up to 2×: compare the
-ratios within one run.
+Run from the repository root (the double is imported from tests/): `.venv/bin/python -m bench.bench_mpc
+[--steps N]`. Timings on shared machines vary up to 2×: compare the ratios within one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import osqp
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for the test double in tests/
-
-from flightsim.vehicle.mpc import LinearMpc, MpcConfig  # noqa: E402
-from tests.test_mpc import MASS_KG, CircleReference, HoldReference, PointMassDouble  # noqa: E402
+from flightsim.vehicle.mpc import LinearMpc, MpcConfig
+from tests.fixtures.mpc_double import MASS_KG, CircleReference, HoldReference, PointMassDouble
 
 OK = {int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)}
 

@@ -29,7 +29,8 @@ quadratically.
 Part 2 — CLAHE. Close-up frames (with sensor noise) of a textured tower and of a white (3 % contrast)
 tower: COLMAP SIFT keypoints per frame and SfM registration on the originals and on the CLAHE copies.
 
-Run: .venv/bin/python bench/bench_sfm.py [--n 40] [--scales 1,2,4] [--baseline-scales 1,2,4] [--sigma 0.3]
+Run from the repository root (the scene helper is imported from tests/): .venv/bin/python -m bench.bench_sfm
+[--n 40] [--scales 1,2,4] [--baseline-scales 1,2,4] [--sigma 0.3]
      [--seed 0] [--workdir DIR] [--skip-clahe]
 Timings on shared machines vary up to 2x between runs: compare ratios within one run.
 """
@@ -40,7 +41,6 @@ import argparse
 import dataclasses
 import resource
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -48,13 +48,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for the scene helper in tests/
-
-from recon import colmap  # noqa: E402
-from recon.enhance import EnhanceConfig, enhance_frames  # noqa: E402
-from recon.frames import image_name  # noqa: E402
-from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm  # noqa: E402
-from tests.fixtures.synthetic_scene import helix_poses, make_scene, render_dataset  # noqa: E402
+from recon import colmap
+from recon.enhance import EnhanceConfig, enhance_frames
+from recon.frames import image_name
+from recon.sfm import SfmConfig, SfmResult, pose_errors, run_sfm
+from tests.fixtures.synthetic_scene import helix_poses, make_scene, render_dataset
 
 STEPS = ("extract", "match", "mapping", "triangulate", "mapping BA", "align/final BA", "total")
 

@@ -11,7 +11,6 @@ from flightsim.interfaces import BodyState
 from flightsim.mission import load_mission
 from flightsim.sensors.baro import BaroConfig, Barometer
 from flightsim.simulate import simulate
-from tests.test_mission import _tiny
 
 
 def test_barometer_reads_height_above_the_pad_with_its_noise():
@@ -31,8 +30,8 @@ def test_barometer_reads_height_above_the_pad_with_its_noise():
     assert abs(readings.std() - 0.1) < 0.01
 
 
-def test_fused_height_stays_tight_near_the_ground_in_gusts(tmp_path):
-    cfg = load_mission(_tiny(tmp_path))
+def test_fused_height_stays_tight_near_the_ground_in_gusts(tiny_mission):
+    cfg = load_mission(tiny_mission)
     cfg = dataclasses.replace(
         cfg,
         sim=dataclasses.replace(cfg.sim, nlos=False),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,36 +15,9 @@ from flightsim.cli import app
 from flightsim.metrics import mission_metrics
 from flightsim.mission import load_mission
 from flightsim.simulate import simulate
+from tests.fixtures.missions import ROOT, TINY_MISSION, write_tiny_mission
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "sample_data" / "tower-sample.mcap"
 runner = CliRunner()
-
-# One agent, one slice at 8 m, quick: take-off, one lap at Ω = 7 m, landing (~75 s of flight).
-TINY = f"""
-extends = "{ROOT / "configs" / "base.toml"}"
-name = "tiny"
-seed = 3
-[planner]
-n_agents = 1
-z_start_m = 8.0
-z_end_m = 8.0
-speed_mps = 1.5
-homes = [[13.0, -20.5]]
-[defects]
-parts = ["tower"]
-categories = ["crack", "corrosion"]
-total_count = 2
-tower_z_range_m = [7.0, 9.0]
-[log]
-camera_rate_hz = 0.5
-"""
-
-
-def _tiny(tmp_path: Path, extra: str = "") -> Path:
-    p = tmp_path / "tiny.toml"
-    p.write_text(TINY + extra)
-    return p
 
 
 @pytest.mark.parametrize("name", ["tower", "blade", "sample"])
@@ -67,7 +39,7 @@ def test_shipped_configs_load(name):
 )
 def test_bad_configuration_is_one_line_and_exit_2(tmp_path, extra, fragment):
     # TOML forbids repeating a table, so fold the extra table into the base text where it exists.
-    text = TINY
+    text = TINY_MISSION
     header = extra.split("\n", 1)[0]
     if header in text:
         text = text.replace(header + "\n", extra)
@@ -84,8 +56,8 @@ def test_bad_configuration_is_one_line_and_exit_2(tmp_path, extra, fragment):
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
-def test_short_mission_flies_on_the_estimate_and_lands(tmp_path):
-    cfg = load_mission(_tiny(tmp_path))
+def test_short_mission_flies_on_the_estimate_and_lands(tiny_mission):
+    cfg = load_mission(tiny_mission)
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, nlos=False))
     result = simulate(cfg)
     m = mission_metrics(result)
@@ -99,8 +71,8 @@ def test_short_mission_flies_on_the_estimate_and_lands(tmp_path):
     assert agent["position_nees_mean_diag"] < 12.0
 
 
-def test_same_seed_same_flight_other_seed_differs(tmp_path):
-    cfg = load_mission(_tiny(tmp_path))
+def test_same_seed_same_flight_other_seed_differs(tiny_mission):
+    cfg = load_mission(tiny_mission)
     a = simulate(cfg, max_sim_s=12.0).agents[0].track.arrays()
     b = simulate(cfg, max_sim_s=12.0).agents[0].track.arrays()
     c = simulate(dataclasses.replace(cfg, seed=4), max_sim_s=12.0).agents[0].track.arrays()
@@ -109,11 +81,11 @@ def test_same_seed_same_flight_other_seed_differs(tmp_path):
     assert not np.array_equal(a["estimate"], c["estimate"])
 
 
-def test_fly_writes_a_log_that_reads_back(tmp_path):
+def test_fly_writes_a_log_that_reads_back(tmp_path, tiny_mission):
     from tests.fixtures.logcheck import check_log
 
     out = tmp_path / "out"
-    res = runner.invoke(app, ["fly", str(_tiny(tmp_path)), "-o", str(out), "--no-plots"])
+    res = runner.invoke(app, ["fly", str(tiny_mission), "-o", str(out), "--no-plots"])
     assert res.exit_code == 0, res.output
     m = json.loads((out / "metrics.json").read_text())
     summary = check_log(out / "mission.mcap")
@@ -123,8 +95,7 @@ def test_fly_writes_a_log_that_reads_back(tmp_path):
     assert not list(out.glob("*.part"))
 
 
-@pytest.mark.skipif(not SAMPLE.exists(), reason="sample log not generated")
-def test_every_defect_of_the_sample_is_seen_by_two_frames():
+def test_every_defect_of_the_sample_is_seen_by_two_frames(sample_log):
     """Ground truth of the shipped sample: each injected defect is in view (distance, incidence, GSD, not
     occluded) of at least two logged frames, computed from the true poses at the image stamps."""
     from flightsim.mission_coverage import defect_views
@@ -134,13 +105,13 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames():
     from tests.fixtures.logcheck import check_log, read_messages
 
     cfg = load_mission(ROOT / "configs" / "sample.toml")
-    summary = check_log(SAMPLE)
+    summary = check_log(sample_log)
     defects = [Defect.from_dict(d) for d in json.loads(summary.attachments["ground_truth_defects.json"])]
     camera = Camera(cfg.camera)
     poses = []
     for agent in summary.agents:
-        truth = {t: m for _, t, m in read_messages(SAMPLE, [f"/truth/{agent}/pose"])}
-        for _, t, _img in read_messages(SAMPLE, [f"/{agent}/camera/image"]):
+        truth = {t: m for _, t, m in read_messages(sample_log, [f"/truth/{agent}/pose"])}
+        for _, t, _img in read_messages(sample_log, [f"/{agent}/camera/image"]):
             p = truth[t].pose
             q = [p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
             body = RigidTransform(Rotation.from_quat(q), np.array([p.position.x, p.position.y, p.position.z]))
@@ -153,7 +124,7 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames():
 def test_fly_log_is_byte_identical_for_a_seed(tmp_path):
     import hashlib
 
-    cfg = _tiny(tmp_path, "[sim]\nground_init_s = 1.0\n")
+    cfg = write_tiny_mission(tmp_path, "[sim]\nground_init_s = 1.0\n")
     digests = []
     for k in range(2):
         out = tmp_path / f"out{k}"

@@ -1,132 +1,32 @@
 """Tests of the linear MPC position controller (flightsim.vehicle.mpc) in closed loop with a small test
 double.
 
-The double is nonlinear where it matters for the controller: a point mass whose thrust acts along the body z
-axis of R = Rz(ψ) Ry(θ) Rx(φ) (aerial_common.frames), roll/pitch/yaw following their commands through
-first-order lags, a first-order thrust lag, linear drag and a wind force. The controller flies on a
-NavEstimate built from the double's state (true values unless a test adds noise).
+The double (tests/fixtures/mpc_double.py) is a point mass with first-order attitude and thrust lags, drag and
+wind; the controller flies on a NavEstimate built from its state (true values unless a test adds noise).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from aerial_common.frames import rotation_from_rpy, wrap_angle
-from flightsim.interfaces import AttitudeCommand, NavEstimate, TrajectoryPoint
+from flightsim.interfaces import BodyState, NavEstimate
+from flightsim.vehicle.attitude import AttitudeConfig, AttitudeController
+from flightsim.vehicle.hexacopter import Hexacopter, VehicleConfig
 from flightsim.vehicle.mpc import LinearMpc, MpcConfig, discretise, hover_model
-
-MASS_KG = 3.42
-G = 9.81
-
-
-# --------------------------------------------------------------------------------------- test double
-@dataclass
-class DoubleParams:
-    mass_kg: float = MASS_KG
-    roll_tau_s: float = 0.257
-    roll_gain: float = 0.75
-    pitch_tau_s: float = 0.259
-    pitch_gain: float = 0.78
-    yaw_tau_s: float = 0.15
-    thrust_tau_s: float = 0.02
-    drag_per_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    wind_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-
-@dataclass
-class PointMassDouble:
-    """Point mass with first-order attitude response and thrust along body z (site frame z up, body FLU)."""
-
-    params: DoubleParams = field(default_factory=DoubleParams)
-    position_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    roll_rad: float = 0.0
-    pitch_rad: float = 0.0
-    yaw_rad: float = 0.0
-    thrust_n: float = MASS_KG * G
-
-    def world_from_body(self) -> np.ndarray:
-        return rotation_from_rpy(self.roll_rad, self.pitch_rad, self.yaw_rad)
-
-    def acceleration(self) -> np.ndarray:
-        p = self.params
-        a = self.thrust_n / p.mass_kg * self.world_from_body()[:, 2]
-        a[2] -= G
-        a -= np.asarray(p.drag_per_s) * self.velocity_mps
-        return a + np.asarray(p.wind_force_n) / p.mass_kg
-
-    def step(self, cmd: AttitudeCommand, dt: float, substeps: int = 2) -> None:
-        p = self.params
-        h = dt / substeps
-        c_roll = 1.0 - math.exp(-h / p.roll_tau_s)
-        c_pitch = 1.0 - math.exp(-h / p.pitch_tau_s)
-        c_yaw = 1.0 - math.exp(-h / p.yaw_tau_s)
-        c_thrust = 1.0 - math.exp(-h / p.thrust_tau_s)
-        for _ in range(substeps):
-            a = self.acceleration()
-            self.position_m = self.position_m + h * self.velocity_mps + 0.5 * h * h * a
-            self.velocity_mps = self.velocity_mps + h * a
-            self.roll_rad += c_roll * (p.roll_gain * cmd.roll_rad - self.roll_rad)
-            self.pitch_rad += c_pitch * (p.pitch_gain * cmd.pitch_rad - self.pitch_rad)
-            self.yaw_rad = float(wrap_angle(self.yaw_rad + c_yaw * wrap_angle(cmd.yaw_rad - self.yaw_rad)))
-            self.thrust_n += c_thrust * (cmd.thrust_n - self.thrust_n)
-
-    def estimate(self, t: float, rng: np.random.Generator | None = None, sigma_m: float = 0.0) -> NavEstimate:
-        pos = self.position_m.copy()
-        vel = self.velocity_mps.copy()
-        if rng is not None and sigma_m > 0.0:
-            pos += rng.normal(0.0, sigma_m, 3)
-            vel += rng.normal(0.0, sigma_m, 3)
-        return NavEstimate(
-            t=t,
-            position_m=pos,
-            velocity_mps=vel,
-            world_from_body=self.world_from_body(),
-            gyro_bias_radps=np.zeros(3),
-            accel_bias_mps2=np.zeros(3),
-            covariance=np.eye(15) * 1e-4,
-        )
-
-
-# --------------------------------------------------------------------------------------- references
-@dataclass(frozen=True)
-class HoldReference:
-    position_m: tuple[float, float, float]
-    yaw_rad: float = 0.0
-    duration_s: float = 1e9
-
-    def sample(self, t: float) -> TrajectoryPoint:
-        return TrajectoryPoint(t, np.array(self.position_m, float), np.zeros(3), np.zeros(3), self.yaw_rad)
-
-
-@dataclass(frozen=True)
-class CircleReference:
-    """Constant-speed circle in a horizontal plane, yaw facing the centre (as the tower inspection flies)."""
-
-    centre_m: tuple[float, float, float] = (13.0, 1.5, 10.0)
-    radius_m: float = 9.0
-    speed_mps: float = 1.0
-    duration_s: float = 1e9
-
-    def sample(self, t: float) -> TrajectoryPoint:
-        w = self.speed_mps / self.radius_m
-        ang = w * t
-        c = np.array(self.centre_m, float)
-        radial = np.array([math.cos(ang), math.sin(ang), 0.0])
-        tangent = np.array([-math.sin(ang), math.cos(ang), 0.0])
-        return TrajectoryPoint(
-            t,
-            c + self.radius_m * radial,
-            self.speed_mps * tangent,
-            -self.speed_mps * w * radial,
-            float(wrap_angle(ang + math.pi)),
-            w,
-        )
+from tests.fixtures.mpc_double import (
+    MASS_KG,
+    CircleReference,
+    DoubleParams,
+    G,
+    HoldReference,
+    PointMassDouble,
+)
 
 
 @dataclass
@@ -427,15 +327,11 @@ def test_update_rejects_time_going_backwards() -> None:
 # ---------------------------------------------------------------------------------------- with the real plant
 def test_holds_position_in_wind_with_the_hexacopter_and_attitude_loop() -> None:
     """Extra: the project's hexacopter and attitude controller in place of the double (ground-truth state as
-    the estimate). The MPC keeps FACTS' attitude model (τ 0.26 s, gain 0.75–0.78) although this attitude loop
+    the estimate). The MPC keeps its attitude model (τ 0.26 s, gain 0.75–0.78) although this attitude loop
     is faster with unit gain: the attitude disturbances absorb the mismatch."""
-    vehicle = pytest.importorskip("flightsim.vehicle.hexacopter")
-    attitude = pytest.importorskip("flightsim.vehicle.attitude")
-    from flightsim.interfaces import BodyState
-
-    vcfg = vehicle.VehicleConfig()
-    plant = vehicle.Hexacopter(vcfg, BodyState(t=0.0, position_m=np.array([0.0, 0.0, 10.0])))
-    att = attitude.AttitudeController(attitude.AttitudeConfig(), vcfg)
+    vcfg = VehicleConfig()
+    plant = Hexacopter(vcfg, BodyState(t=0.0, position_m=np.array([0.0, 0.0, 10.0])))
+    att = AttitudeController(AttitudeConfig(), vcfg)
     ctrl = LinearMpc(MpcConfig(), vcfg.total_mass_kg, vcfg.gravity_mps2, max_thrust_n=vcfg.max_thrust_n)
     ref = HoldReference((1.0, 0.0, 10.0), yaw_rad=0.5)
     wind_mps = np.array([8.0, 3.0, 0.0])
