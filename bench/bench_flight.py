@@ -59,18 +59,18 @@ def _with(cfg: MissionConfig, **sections: dict) -> MissionConfig:
 class _PointwiseReference:
     """Hides `sample_many`: the MPC then samples its horizon one point at a time (the naive way)."""
 
-    def __init__(self, ref) -> None:  # noqa: ANN001
+    def __init__(self, ref) -> None:
         self._ref = ref
 
     @property
     def duration_s(self) -> float:
         return self._ref.duration_s
 
-    def sample(self, t: float):  # noqa: ANN201
+    def sample(self, t: float):
         return self._ref.sample(t)
 
 
-def run(cfg: MissionConfig, **kw) -> dict:  # noqa: ANN003
+def run(cfg: MissionConfig, **kw) -> dict:
     t0 = time.perf_counter()
     result = simulate(cfg, **kw)
     m = mission_metrics(result)

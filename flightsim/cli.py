@@ -7,7 +7,7 @@ import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -16,6 +16,9 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from aerial_common.cli import user_errors
 from aerial_common.config import dump_json
 from aerial_common.errors import UserError
+
+if TYPE_CHECKING:  # the simulator is imported lazily: the CLI starts fast
+    from flightsim.simulate import SimulationResult
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Simulate drone inspection missions.")
 console = Console(stderr=True)
@@ -36,7 +39,7 @@ def _write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _write_outputs(result, metrics: dict, out: Path, plots: bool) -> None:  # noqa: ANN001 - SimulationResult
+def _write_outputs(result: SimulationResult, metrics: dict, out: Path, plots: bool) -> None:
     """metrics.json (atomic), the plots, and the terminal summary: the same for `fly` and `revisit`."""
     _write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:

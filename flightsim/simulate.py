@@ -193,7 +193,7 @@ class _ShiftedReference:
     points, so `sample_many` gathers rows instead of evaluating the piecewise polynomial at every control
     step. Times off the grid (by more than 1 ns) are evaluated as before."""
 
-    def __init__(self, reference, t0: float, land_speed_mps: float, grid_s: float | None = None) -> None:  # noqa: ANN001
+    def __init__(self, reference, t0: float, land_speed_mps: float, grid_s: float | None = None) -> None:
         self._ref = reference
         self._t0 = t0
         self._v = land_speed_mps
@@ -225,7 +225,7 @@ class _ShiftedReference:
     def duration_s(self) -> float:
         return self._ref.duration_s
 
-    def sample(self, t: float):  # noqa: ANN201
+    def sample(self, t: float):
         p = self._ref.sample(t - self._t0)
         over = t - self._t0 - self._ref.duration_s
         if over <= 0.0:
@@ -234,7 +234,7 @@ class _ShiftedReference:
         pos[2] -= self._v * over
         return dataclasses.replace(p, position_m=pos, velocity_mps=np.array([0.0, 0.0, -self._v]))
 
-    def sample_many(self, ts):  # noqa: ANN001, ANN201
+    def sample_many(self, ts):
         tau = np.asarray(ts, dtype=float) - self._t0
         many = self._lookup(tau) if self._table is not None else None
         if many is None:

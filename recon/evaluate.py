@@ -192,7 +192,7 @@ def band_texture(z_top_m: float | None, cfg: EvalConfig) -> str:
     return "white"
 
 
-def _scene(mesh: trimesh.Trimesh):  # noqa: ANN202 - open3d type, imported lazily
+def _scene(mesh: trimesh.Trimesh):  # open3d type, imported lazily
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()

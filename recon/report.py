@@ -209,7 +209,7 @@ def _outputs(layout: RunLayout) -> dict[str, str | None]:
 # --------------------------------------------------------------------------- plots
 
 
-def _figure(width_in: float, height_in: float):  # noqa: ANN202 - matplotlib Figure
+def _figure(width_in: float, height_in: float):  # matplotlib Figure
     # The object API with the Agg canvas: no pyplot global state, no display needed.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

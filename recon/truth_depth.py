@@ -50,7 +50,7 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 
-def structure_scene(mesh: trimesh.Trimesh):  # noqa: ANN201 - open3d type, imported lazily
+def structure_scene(mesh: trimesh.Trimesh):  # open3d type, imported lazily
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()

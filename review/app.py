@@ -292,7 +292,7 @@ class ReviewApp:
             except UserError as exc:  # the store was closed under us (shutdown) or the file is gone
                 if not self._stop.is_set():
                     log.warning("defect store poll: %s", exc)
-            except Exception:  # noqa: BLE001 - keep polling; one bad refresh must not freeze every tab
+            except Exception:  # keep polling; one bad refresh must not freeze every tab
                 log.exception("defect store poll failed")
 
     def observations(self, rec: DefectRecord) -> tuple[list[Observation], Observation | None]:

@@ -69,7 +69,7 @@ def serve(
     if warning:
         print(warning, file=sys.stderr)
 
-    def ready(viewer) -> None:  # noqa: ANN001 - review.app.ReviewApp, imported lazily
+    def ready(viewer) -> None:  # review.app.ReviewApp, imported lazily
         t = viewer.timings
         root, url = viewer.data.layout.root, viewer.url
         print(f"review: {root} on {url}  (scene ready in {t['ready_s']:.1f} s; Ctrl-C to stop)")

@@ -124,7 +124,7 @@ class FramesPanel:
         )
         self.select(self._ids[int(np.clip(i + n, 0, len(self._ids) - 1))])
 
-    def _guard(self):  # noqa: ANN202 - a tiny context manager
+    def _guard(self):  # a tiny context manager
         panel = self
 
         class _G:

@@ -157,7 +157,7 @@ def load_display_model(layout: RunLayout, max_faces: int, max_points: int) -> Di
         try:
             glb = trimesh.load(layout.web_mesh, force="mesh")
             return DisplayModel("web_mesh", layout.web_mesh, np.asarray(glb.vertices), None, None, glb)
-        except Exception as exc:  # noqa: BLE001 - a damaged GLB falls back to the PLY mesh
+        except Exception as exc:  # a damaged GLB falls back to the PLY mesh
             log.warning("%s: unreadable (%s); using the PLY mesh", layout.web_mesh, exc)
     if layout.mesh_ply.is_file():
         return _mesh_model(layout.mesh_ply, max_faces)
@@ -227,7 +227,7 @@ def load_structure(layout: RunLayout) -> tuple[F64, NDArray[np.int64]] | None:
 
     try:
         m = trimesh.load(layout.structure_ply, force="mesh")
-    except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds; the model is optional context
+    except Exception as exc:  # trimesh raises many kinds; the model is optional context
         log.warning("%s: unreadable (%s)", layout.structure_ply, exc)
         return None
     return np.asarray(m.vertices, dtype=float), np.asarray(m.faces, dtype=np.int64)

@@ -44,7 +44,7 @@ def _camera_at(azimuth_rad: float) -> np.ndarray:
     return look_at(eye, [0.0, 0.0, 0.0]).matrix()
 
 
-def _azimuth(samples) -> np.ndarray:  # noqa: ANN001
+def _azimuth(samples) -> np.ndarray:
     return np.abs(np.arctan2(samples.points_m[:, 1], samples.points_m[:, 0]))
 
 

@@ -209,7 +209,7 @@ def test_noisier_ranges_still_within_ten_centimetres() -> None:
     assert r.rmse() <= 0.10
 
 
-def _cylinder_scene(radius_m: float = 2.25, height_m: float = 60.0):  # noqa: ANN202
+def _cylinder_scene(radius_m: float = 2.25, height_m: float = 60.0):
     import open3d as o3d
     import trimesh
 

@@ -47,7 +47,7 @@ def blade_plan(turbine: Structure) -> MissionPlan:
     return plan
 
 
-def _inspect_samples(agent, dt: float = 0.1):  # noqa: ANN001, ANN202
+def _inspect_samples(agent, dt: float = 0.1):
     """Reference samples inside inspection segments, away from their ends by the filter's half width
     (there the filter blends in the transit legs)."""
     pad = agent.reference.pad_s

@@ -328,7 +328,7 @@ def test_serving_beyond_loopback_warns(run_dir: Path, monkeypatch: pytest.Monkey
 
     seen = {}
 
-    def fake_serve(run, host, port, inspector, on_ready):  # noqa: ANN001 - stands in for review.app.serve
+    def fake_serve(run, host, port, inspector, on_ready):  # stands in for review.app.serve
         seen.update(run=run, host=host, port=port)
 
     monkeypatch.setattr(review.app, "serve", fake_serve)

@@ -36,7 +36,7 @@ VIEW_W, VIEW_H = 640, 480
 TWO_FRAMES = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
 
 
-def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001 - a predicate
+def _wait(cond, timeout_s: float, what: str) -> None:  # a predicate
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
@@ -44,7 +44,7 @@ def _wait(cond, timeout_s: float, what: str) -> None:  # noqa: ANN001 - a predic
         time.sleep(0.05)
 
 
-def _pixel_ray(eye, target, fov_rad, x_px, y_px, w_px, h_px) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+def _pixel_ray(eye, target, fov_rad, x_px, y_px, w_px, h_px) -> tuple[np.ndarray, np.ndarray]:
     """The site-frame ray of a canvas pixel for a pinhole camera at `eye` looking at `target`, z up."""
     f = np.asarray(target, float) - eye
     f /= np.linalg.norm(f)
@@ -57,7 +57,7 @@ def _pixel_ray(eye, target, fov_rad, x_px, y_px, w_px, h_px) -> tuple[np.ndarray
     return np.asarray(eye, float), d / np.linalg.norm(d)
 
 
-def _click_until(page, x: float, y: float, done, what: str, prepare=None, tries: int = 3) -> None:  # noqa: ANN001
+def _click_until(page, x: float, y: float, done, what: str, prepare=None, tries: int = 3) -> None:
     """A real click, repeated (up to `tries`) while nothing arrives: under load, software WebGL can still be
     drawing the first frames when the first click lands, and the client can move its camera after the test set
     it. Before each retry `prepare()` puts the view back; the same pixel is clicked each time."""

@@ -199,7 +199,7 @@ def test_uwb_latency_delays_arrival() -> None:
     assert out[0][0] >= 0.1
 
 
-def _box_scene(centre: np.ndarray, extents: np.ndarray):  # noqa: ANN202
+def _box_scene(centre: np.ndarray, extents: np.ndarray):
     import open3d as o3d
     import trimesh
 

@@ -48,6 +48,7 @@ from aerial_common.solids import inside_parts
 from flightsim.planning.planner import (
     AgentPlan,
     MissionPlan,
+    PlannerConfig,
     _Clearance,
     _Knots,
     _line,
@@ -195,13 +196,13 @@ def parse_revisit(doc: Any, source: str | Path, cfg: RevisitConfig | None = None
     return out
 
 
-def _number(v: Any, what: str, fail: Any) -> float:  # noqa: ANN401 - JSON value
+def _number(v: Any, what: str, fail: Any) -> float:  # JSON value
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
         raise fail(f"{what} must be a finite number, got {v!r}")
     return float(v)
 
 
-def _vec3(v: Any, what: str, fail: Any) -> tuple[float, float, float]:  # noqa: ANN401 - JSON value
+def _vec3(v: Any, what: str, fail: Any) -> tuple[float, float, float]:  # JSON value
     if not isinstance(v, list | tuple) or len(v) != 3:
         raise fail(f"{what} must be [x, y, z] in metres, got {v!r}")
     x, y, z = (_number(c, what, fail) for c in v)
@@ -320,7 +321,7 @@ def plan_revisit(
     return RevisitPlan(source, plan, holds)
 
 
-def _o3d_points(pts: F64) -> Any:  # noqa: ANN401 - open3d tensor
+def _o3d_points(pts: F64) -> Any:  # open3d tensor
     import open3d as o3d
 
     return o3d.core.Tensor(np.ascontiguousarray(pts, dtype=np.float32))
@@ -331,7 +332,7 @@ def _check_waypoints(
     structure: Structure,
     router: _Router,
     waypoints: Sequence[RevisitWaypoint],
-    fail: Any,  # noqa: ANN401
+    fail: Any,
 ) -> None:
     rcfg = cfg.revisit
     uwb = UwbRanging(
@@ -372,8 +373,8 @@ def _knots(
     waypoints: Sequence[RevisitWaypoint],
     pad_s: float,
     router: _Router,
-    pcfg: Any,  # noqa: ANN401 - PlannerConfig
-    fail: Any,  # noqa: ANN401
+    pcfg: PlannerConfig,
+    fail: Any,
 ) -> _Knots:
     kn = _Knots()
     clr = router.clr

@@ -143,7 +143,7 @@ class Structure:
         return pts, self.mesh.face_normals[face], self.face_part[face]
 
     @cached_property
-    def raycasting_scene(self):  # noqa: ANN201 - open3d type, imported lazily
+    def raycasting_scene(self):  # open3d type, imported lazily
         """open3d RaycastingScene of the mesh (line of sight, rendering, distances)."""
         import open3d as o3d
 
