@@ -7,7 +7,7 @@ import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -17,6 +17,9 @@ from aerial_common.cli import user_errors
 from aerial_common.config import dump_json
 from aerial_common.errors import UserError
 from aerial_common.run.atomic import atomic_write_text
+
+if TYPE_CHECKING:  # the simulator is imported lazily: the CLI starts fast
+    from flightsim.simulate import SimulationResult
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Simulate drone inspection missions.")
 console = Console(stderr=True)
@@ -31,7 +34,7 @@ def _overrides(wind: str | None, seed: int | None) -> dict[str, Any]:
     return out
 
 
-def _write_outputs(result, metrics: dict, out: Path, plots: bool) -> None:  # noqa: ANN001 - SimulationResult
+def _write_outputs(result: SimulationResult, metrics: dict, out: Path, plots: bool) -> None:
     """metrics.json (atomic), the plots, and the terminal summary: the same for `fly` and `revisit`."""
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     if plots:
@@ -87,7 +90,7 @@ def revisit(
 def _revisit(cfg: Any, waypoints: Path, out: Path, plots: bool) -> None:
     from flightsim.flight_log import fly_revisit_and_log
     from flightsim.metrics import mission_metrics
-    from flightsim.revisit import load_revisit
+    from flightsim.planning.revisit import load_revisit
 
     load_revisit(waypoints, cfg.revisit)  # a malformed file fails before the output directory is made
     _prepare_out(out, cfg)
@@ -153,7 +156,7 @@ def _progress_bar(description: str) -> Iterator[Any]:
 @contextmanager
 def _naming(config: Path) -> Iterator[None]:
     """Planning and mission-check errors name the mission file they come from."""
-    from flightsim.planner import PlanningError
+    from flightsim.planning.planner import PlanningError
     from flightsim.simulate import MissionCheckError
 
     try:
@@ -242,8 +245,8 @@ def plan(
 ) -> None:
     """Plan a mission (C-CPP) without flying it and print slices, agents and flight times."""
     from flightsim.mission import load_mission
-    from flightsim.planner import plan_mission
-    from flightsim.structure import build_turbine
+    from flightsim.planning.planner import plan_mission
+    from flightsim.world.structure import build_turbine
 
     cfg = load_mission(config)
     with _naming(config):

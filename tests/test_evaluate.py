@@ -11,7 +11,7 @@ import trimesh
 
 from aerial_common.run.frames import FrameRecord, write_frames_json
 from aerial_common.run.layout import RunLayout
-from flightsim.structure import StructureConfig, build_turbine
+from flightsim.world.structure import StructureConfig, build_turbine
 from recon import evaluate as ev
 
 L = 1.0  # box side, m

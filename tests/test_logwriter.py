@@ -1,8 +1,8 @@
-"""Tests of flightsim.logwriter against the log contract, read back through the MCAP decoders.
+"""Tests of flightsim.log.writer against the log contract, read back through the MCAP decoders.
 
 A synthetic 2-agent mission (circle trajectories, noisy JPEG frames, UWB ranges with latency, a small
-mesh, seeded defects) is written in tmp_path and checked by tests/logcheck.py, then values are compared
-with what went in.
+mesh, seeded defects) is written in tmp_path and checked by tests/fixtures/logcheck.py, then values are
+compared with what went in.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from scipy.spatial.transform import Rotation
 from aerial_common import logcontract as lc
 from aerial_common.frames import body_from_cam, rot_z
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
-from flightsim.logwriter import LogRates, McapLogWriter
-from tests.logcheck import LogCheckError, check_log, read_messages
+from flightsim.log.writer import LogRates, McapLogWriter
+from tests.fixtures.logcheck import LogCheckError, check_log, read_messages
 
 # Anchor ids are the sensor's 0-based indices; the labels are the paper's names.
 ANCHORS = {
@@ -42,7 +42,7 @@ SITE = lc.SiteInfo(
 )
 K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
 D = np.array([0.01, -0.02, 0.0, 0.0, 0.001])
-DEFECTS = [  # as flightsim.defects.Defect.to_dict() makes them: the contract keys plus extra ones
+DEFECTS = [  # as flightsim.world.defects.Defect.to_dict() makes them: the contract keys plus extra ones
     {"id": "D1", "category": "crack", "severity": 4, "position_m": [13.0, -0.8, 20.0],
      "normal": [0.0, -1.0, 0.0], "extent_m": 0.4, "part": "tower", "part_id": 1, "look_seed": 11},
     {"id": "D2", "category": "erosion", "severity": 2, "position_m": [14.1, 1.5, 50.0],

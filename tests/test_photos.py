@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from aerial_common.geodesy import site_to_wgs84
-from recon.cli import app
 from aerial_common.run.frame_geo import georeference
-from recon.ingest import IngestConfig, ingest
 from aerial_common.run.layout import RunLayout
+from recon.cli import app
+from recon.ingest import IngestConfig, ingest
 from recon.photos import read_photo, world_from_cam_gimbal
 from tests.photo_fixture import dji_xmp, write_photo
 

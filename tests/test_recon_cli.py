@@ -17,8 +17,8 @@ from aerial_common.run.layout import STAGES, RunLayout
 from recon import pipeline
 from recon.cli import app
 from recon.config import ReconConfig, load_recon_config
-from tests.ros2_fixture import write_ros2_log
-from tests.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
+from tests.fixtures.ros2_log import write_ros2_log
+from tests.fixtures.synthetic_scene import TOWER_XY_M, make_scene, pinhole_K
 from tests.test_ingest import EXTRINSIC, H, K, W, body_pose, noise_jpeg, write_mission_log
 
 runner = CliRunner()
@@ -306,7 +306,7 @@ def test_truncated_log_completes_with_a_warning(fast_config: Path, tmp_path: Pat
 
 def test_no_image_topic(tmp_path: Path) -> None:
     from flightsim.interfaces import NavEstimate
-    from flightsim.logwriter import McapLogWriter
+    from flightsim.log.writer import McapLogWriter
     from tests.test_ingest import SITE
 
     path = tmp_path / "poses.mcap"

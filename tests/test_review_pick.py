@@ -18,7 +18,7 @@ from aerial_common.errors import InputFileError, UserError
 from aerial_common.frames import look_at
 from aerial_common.run.frames import FrameRecord, write_frames_json
 from aerial_common.run.layout import RunLayout
-from flightsim.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
+from flightsim.world.structure import PART_BLADE, PART_TOWER, StructureConfig, build_turbine
 from review.surface import Surface, SurfaceConfig, TriangleMesh, pixel_ray
 from review.visibility import best_view, crop, observations, view_scores
 

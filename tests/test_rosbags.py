@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from aerial_common.errors import InputFileError
+from aerial_common.run.layout import RunLayout
 from recon import logs
 from recon.ingest import IngestConfig, check_inputs, ingest
-from aerial_common.run.layout import RunLayout
 from recon.rosbag_writer import convert_log
-from tests.ros2_fixture import write_ros2_log
+from tests.fixtures.ros2_log import write_ros2_log
 from tests.test_ingest import EXTRINSIC, D, H, K, W, _ros2_inputs
 
 

@@ -11,9 +11,9 @@ import pytest
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError
 from aerial_common.frames import rotation_from_rpy
-from flightsim.imu import Imu, ImuConfig
 from flightsim.interfaces import BodyState
-from flightsim.uwb import PAPER_ANCHORS_M, UwbConfig, UwbRanging
+from flightsim.sensors.imu import Imu, ImuConfig
+from flightsim.sensors.uwb import PAPER_ANCHORS_M, UwbConfig, UwbRanging
 
 G = 9.81
 
@@ -199,7 +199,7 @@ def test_uwb_latency_delays_arrival() -> None:
     assert out[0][0] >= 0.1
 
 
-def _box_scene(centre: np.ndarray, extents: np.ndarray):  # noqa: ANN202
+def _box_scene(centre: np.ndarray, extents: np.ndarray):
     import open3d as o3d
     import trimesh
 

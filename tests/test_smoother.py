@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from aerial_common.run.frames import read_frames_json
 from aerial_common.run.layout import RunLayout
 from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
-from flightsim.logwriter import LogRates, McapLogWriter
+from flightsim.log.writer import LogRates, McapLogWriter
 from recon.ingest import IngestConfig, ingest
 from recon.poses import PoseTrack
 from recon.smoother import ImuSeries, RangeSeries, SmootherConfig, smooth_trajectory, structure_blocker

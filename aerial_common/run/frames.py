@@ -372,7 +372,7 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
 
 
 def frames_to_csv(frames: Iterable[FrameRecord], extra: dict[str, dict[str, str]] | None = None) -> str:
-    """The CSV table; `extra` (frame id -> more columns, e.g. aerial_common.run.frame_geo's) adds columns at the end."""
+    """The CSV table; `extra` (frame id -> more columns, e.g. frame_geo's) adds columns at the end."""
     buf = io.StringIO()
     more = list(next(iter(extra.values()), {})) if extra else []
     w = csv.DictWriter(buf, fieldnames=[*CSV_COLUMNS, *more], lineterminator="\n")

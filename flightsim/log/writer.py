@@ -71,9 +71,7 @@ SiteInfo = lc.SiteInfo
 F64 = NDArray[np.float64]
 Compression = Literal["zstd", "lz4"] | None
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, None: CompressionType.NONE}
-LIBRARY = (
-    f"aerial-inspector flightsim.logwriter contract/{lc.LOG_CONTRACT_VERSION}; mcap-python/{mcap.__version__}"
-)
+LIBRARY = f"aerial-inspector flightsim contract/{lc.LOG_CONTRACT_VERSION}; mcap-python/{mcap.__version__}"
 
 
 @dataclass(frozen=True)
