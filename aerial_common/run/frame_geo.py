@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -21,16 +21,28 @@ from aerial_common.geodesy import site_to_wgs84
 
 if TYPE_CHECKING:
     from aerial_common.run.frames import FrameRecord
-    from aerial_common.run.layout import RunLayout
 
 COLUMNS = ("lat_deg", "lon_deg", "ellipsoid_height_m", "source")
 
 
-def sources_path(layout: RunLayout) -> Path:
+class RunPaths(Protocol):
+    """The paths of the run layout this module needs (the layout publishes the columns, so it cannot be
+    imported here without a cycle)."""
+
+    @property
+    def ingest_frames(self) -> Path: ...
+
+    @property
+    def site_json(self) -> Path: ...
+
+    def write_json(self, path: Path, doc: Any) -> object: ...
+
+
+def sources_path(layout: RunPaths) -> Path:
     return layout.ingest_frames.parent / "sources.json"
 
 
-def write_sources(layout: RunLayout, sources: Mapping[str, Mapping[str, Any]]) -> None:
+def write_sources(layout: RunPaths, sources: Mapping[str, Mapping[str, Any]]) -> None:
     layout.write_json(sources_path(layout), {"frames": dict(sources)})
 
 
@@ -41,7 +53,7 @@ def _read(path: Path) -> Any:
         return None
 
 
-def georeference(layout: RunLayout) -> lc.Georeference | None:
+def georeference(layout: RunPaths) -> lc.Georeference | None:
     """The run's georeference from ingest/site.json, None when it has none (or the file is unreadable)."""
     doc = _read(layout.site_json)
     g = doc.get("georeference") if isinstance(doc, dict) else None
@@ -55,7 +67,7 @@ def georeference(layout: RunLayout) -> lc.Georeference | None:
         return None
 
 
-def columns(layout: RunLayout, frames: Sequence[FrameRecord]) -> dict[str, dict[str, str]] | None:
+def columns(layout: RunPaths, frames: Sequence[FrameRecord]) -> dict[str, dict[str, str]] | None:
     """frame id -> the extra CSV columns; None when the run has neither sources nor a georeference."""
     doc = _read(sources_path(layout))
     sources = doc.get("frames", {}) if isinstance(doc, dict) else {}
