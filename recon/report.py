@@ -78,7 +78,8 @@ def unregistered_stretches(frames: Sequence[FrameRecord], min_frames: int = 1) -
                 run.append(f)
                 continue
             if len(run) >= min_frames:
-                z = [r.centre_prior_m[2] for r in run]
+                # Heights from the priors; none without priors (the placeholder says nothing).
+                z = [r.centre_prior_m[2] for r in run if r.has_prior] or [math.nan]
                 out.append(
                     {
                         "agent": agent,
@@ -361,20 +362,12 @@ def summary_renderable(
         parts.append(Text("the model is not metric (not in the site frame)", style="yellow"))
     keeps = "they keep their UWB poses" if report["has_priors"] else "no pose"
     for s in report["unregistered_stretches"]:
-        if not report["has_priors"]:  # without priors the height along the flight is unknown
-            parts.append(
-                Text(
-                    f"  unregistered: {s['agent']} t {s['t_start_s']:.1f}–{s['t_end_s']:.1f} s, "
-                    f"{s['frames']} keyframe{'s' if s['frames'] != 1 else ''} ({keeps})",
-                    style="yellow",
-                )
-            )
-            continue
+        # Without priors the height along the flight is unknown (null).
+        z = "" if s.get("z_min_m") is None else f", z {s['z_min_m']:.1f}–{s['z_max_m']:.1f} m"
         parts.append(
             Text(
                 f"  unregistered: {s['agent']} t {s['t_start_s']:.1f}–{s['t_end_s']:.1f} s, "
-                f"{s['frames']} keyframe{'s' if s['frames'] != 1 else ''},"
-                f" z {s['z_min_m']:.1f}–{s['z_max_m']:.1f} m ({keeps})",
+                f"{s['frames']} keyframe{'s' if s['frames'] != 1 else ''}{z} ({keeps})",
                 style="yellow",
             )
         )

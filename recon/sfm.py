@@ -43,6 +43,7 @@ sfm_stats.json; the model directory and files are written under temporary names,
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -280,14 +281,29 @@ def sequential_pairs(
 # --------------------------------------------------------------------------- artifacts
 
 
+_WRITE_MARGIN_BYTES = 1 << 20  # less free space than this after a write: the write may have been cut short
+
+
 def _write_model(model: colmap.SparseModel, work_dir: Path, text: bool) -> tuple[Path, Path]:
     model_dir, ply = work_dir / "model", work_dir / "points.ply"
     tmp = work_dir / ".model.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     model.write(tmp, text=text)
+    # COLMAP writes through C++ streams, which fail silently on a full disk: read the model back.
+    try:
+        back = colmap.read_model(tmp)
+        complete = (back.num_registered, back.num_points) == (model.num_registered, model.num_points)
+    except (RuntimeError, ValueError):
+        complete = False
+    if not complete:
+        if shutil.disk_usage(work_dir).free < _WRITE_MARGIN_BYTES:
+            raise OSError(errno.ENOSPC, "No space left on device (the model came out incomplete)", str(tmp))
+        raise RuntimeError(f"{tmp}: the model written by COLMAP does not read back")
     ply_tmp = work_dir / ".points.ply.tmp"
     model.export_ply(ply_tmp)
+    if shutil.disk_usage(work_dir).free < _WRITE_MARGIN_BYTES:
+        raise OSError(errno.ENOSPC, "No space left on device (the PLY may be incomplete)", str(ply_tmp))
     replace_dir(tmp, model_dir)
     os.replace(ply_tmp, ply)
     return model_dir, ply

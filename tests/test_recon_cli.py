@@ -214,6 +214,92 @@ def test_end_to_end_rerun_resumes_and_from_redoes(e2e, rendered_mission, fast_co
     assert json.loads(layout.stage_report("sfm").read_text())["key"] == key
 
 
+# --------------------------------------------------------------------------- verdicts
+
+BLANK_FROM = 8  # frames 8-15 of the one agent are blank: half the keyframes cannot register
+
+
+@pytest.fixture(scope="module")
+def half_blank_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One agent, 16 frames along the helix of `rendered_mission`, the second half blank."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    scene = make_scene(rng)
+    k_render = pinhole_K(320, 240)
+    times = [0.5 * (k + 0.5) for k in range(16)]
+    frames = []
+    for k, t in enumerate(times):
+        rgb = np.full((240, 320, 3), 250, np.uint8)
+        if k < BLANK_FROM:
+            pose = _true_world_from_cam(0, t * DURATION_S / 8.0)
+            rgb = scene.render(pose, k_render, 320, 240, supersample=2)
+        frames.append(cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes())
+
+    def body(i: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+        return _true_body(i, t * DURATION_S / 8.0)
+
+    path = tmp_path_factory.mktemp("half_blank") / "half.mcap"
+    log = write_mission_log(
+        path, duration_s=8.0, image_dt_s=0.5, jpegs={"agent1": frames}, pose_of=body, truth_of=body,
+        seed=2, camera=(k_render, np.zeros(5), 320, 240),
+    )  # fmt: skip
+    return log.paths[0]
+
+
+def verdict_lines(result) -> dict[str, str]:
+    """stage -> its verdict line of the summary (the last lines of stdout)."""
+    out = {}
+    for ln in result.stdout.splitlines():
+        mark, _, rest = ln.partition(" ")
+        stage, sep, verdict = rest.partition(": ")
+        if mark in ("✓", "!", "✗") and sep and stage in STAGES:
+            out[stage] = f"{mark} {verdict}"
+    return out
+
+
+def test_half_blank_log_degrades_sfm_and_exits_0(half_blank_log: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "nodense.toml"
+    cfg.write_text(FAST_TOML + "\n[dense]\nenabled = false\n")
+    r = recon("run", half_blank_log, "-o", tmp_path / "run", "--config", cfg)
+    assert r.exit_code == 0, r.output
+    lines = verdict_lines(r)
+    assert list(lines) == list(STAGES)
+    assert lines["sfm"].startswith("! degraded: ") and "keyframes registered" in lines["sfm"]
+    assert lines["ingest"] == lines["enhance"] == lines["dense"] == lines["report"] == "✓ ok"
+    # The per-stage mark on stderr follows the verdict: no ✓ over the degraded stage.
+    assert "✓ sfm" not in r.stderr and "! sfm (" in r.stderr and "✓ ingest (" in r.stderr
+    report = json.loads(RunLayout(tmp_path / "run").stage_report("sfm").read_text())
+    assert report["verdict"]["level"] == "degraded"
+    assert 0.2 <= report["registered"] / report["frames"] < 0.8
+    # The summary's verdict lines are its last lines.
+    assert r.stdout.rstrip().splitlines()[-1].startswith("✓ report: ok")
+
+
+def test_noise_log_fails_sfm_and_dense_and_exits_3(
+    noise_log: Path, fast_config: Path, tmp_path: Path
+) -> None:
+    r = recon("run", noise_log, "-o", tmp_path / "run", "--config", fast_config)
+    assert r.exit_code == 3, r.output
+    lines = verdict_lines(r)
+    assert lines["sfm"].startswith("✗ failed: ") and "no usable model" in lines["sfm"]
+    assert lines["dense"].startswith("✗ failed: ") and lines["ingest"] == "✓ ok"
+    assert "✓ sfm" not in r.stderr and "✗ sfm (" in r.stderr
+    assert error_line(r) == f"error: {tmp_path / 'run'}: stage(s) failed: sfm, dense (outputs kept)"
+    assert RunLayout(tmp_path / "run").read_stage_report("report") is not None  # everything written
+
+
+def test_copied_run_reports_its_own_path(noise_log: Path, fast_config: Path, tmp_path: Path) -> None:
+    import shutil
+
+    recon("run", noise_log, "-o", tmp_path / "old", "--config", fast_config)
+    shutil.copytree(tmp_path / "old", tmp_path / "new")
+    r = recon("run", noise_log, "-o", tmp_path / "new", "--config", fast_config)
+    warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert warnings and not any(str(tmp_path / "old") in w for w in warnings)
+    assert any(str(tmp_path / "new") in w for w in warnings)
+
+
 # --------------------------------------------------------------------------- resuming (fast)
 
 
@@ -299,10 +385,16 @@ def test_no_image_topic(tmp_path: Path) -> None:
 
 
 def test_no_pose_topic_runs_and_says_not_metric(fast_config: Path, tmp_path: Path) -> None:
-    log = write_mission_log(tmp_path / "m.mcap", poses=False, truth=False)
+    log = write_mission_log(tmp_path / "m.mcap", poses=False, truth=False, extrinsic=False)
     r = recon("run", log.paths[0], "-o", tmp_path / "run", "--config", fast_config)
     assert r.exit_code == NOISE_EXIT, r.output
     assert "not metric" in r.stderr and "not metric" in r.stdout
+    # Without poses nothing keeps a UWB pose, and the camera mount does not matter.
+    assert "UWB" not in r.output and "tilted" not in r.output and "they have no pose" in r.stderr
+    rows = (tmp_path / "run" / "frames.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    for row in rows[1:]:
+        assert all(v == "" for c, v in zip(header, row.split(",")) if c.startswith("prior_"))
     kf = read_frames_json(RunLayout(tmp_path / "run").keyframes_frames)
     assert all(f.status == "keyframe" for f in kf)  # nothing to select by without poses
 

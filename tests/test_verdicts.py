@@ -167,7 +167,7 @@ def _summary_report(reproj: float | None, plausible: bool) -> dict:
         "has_priors": False,
         "metric": False,
         "unregistered_stretches": [
-            {"agent": "a1", "t_start_s": 1.0, "t_end_s": 1.0, "frames": 1, "z_min_m": 0.0, "z_max_m": 0.0}
+            {"agent": "a1", "t_start_s": 1.0, "t_end_s": 1.0, "frames": 1, "z_min_m": None, "z_max_m": None}
         ],
         "refined_minus_uwb": {"position_m": {"n": 0}, "rotation_deg": {"n": 0}},
         "verdicts": {"ingest": {"level": "ok", "reasons": []}, "sfm": {"level": "failed", "reasons": ["x"]}},
@@ -186,7 +186,7 @@ def test_summary_ends_with_the_verdict_lines_and_prints_no_absurd_figure() -> No
     assert text.rstrip().splitlines()[-2:] == ["✓ ingest: ok", "✗ sfm: failed: x"]
     assert "e+87" not in text and "1572" not in text and "not a plausible figure" in text
     # Without priors nothing keeps a UWB pose.
-    assert "UWB" not in text and "(no pose)" in text
+    assert "UWB" not in text and "(no pose)" in text and " z " not in text
     given = {"sfm": Verdict("degraded", ("y",)), "report": Verdict("ok")}
     lines = _text(summary_renderable(_summary_report(0.5, True), verdicts=given)).rstrip().splitlines()
     assert lines[-2:] == ["! sfm: degraded: y", "✓ report: ok"]
