@@ -118,8 +118,10 @@ def build_report(
     d_pos = [float(np.linalg.norm(f.world_from_cam_refined[:3, 3] - f.centre_prior_m)) for f in refined]
     d_rot = [rotation_difference_deg(f.world_from_cam_prior, f.world_from_cam_refined) for f in refined]
     reproj = sfm.get("mean_reprojection_error_px")
-    plausible = isinstance(reproj, int | float) and math.isfinite(reproj)
-    plausible = plausible and reproj <= checks.sfm.failed_reprojection_error_px
+    # No figure (no points: null) prints as "–"; a number beyond what COLMAP's filters allow is not printed.
+    plausible = not isinstance(reproj, int | float) or (
+        math.isfinite(reproj) and reproj <= checks.sfm.failed_reprojection_error_px
+    )
 
     truth = None
     truth_poses: dict[str, np.ndarray] = {}

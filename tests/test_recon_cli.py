@@ -390,7 +390,8 @@ def test_no_pose_topic_runs_and_says_not_metric(fast_config: Path, tmp_path: Pat
     assert r.exit_code == NOISE_EXIT, r.output
     assert "not metric" in r.stderr and "not metric" in r.stdout
     # Without poses nothing keeps a UWB pose, and the camera mount does not matter.
-    assert "UWB" not in r.output and "tilted" not in r.output and "they have no pose" in r.stderr
+    assert "UWB" not in r.output and "tilted" not in r.output and "no frame gets a pose" in r.stderr
+    assert "mean reprojection error –" in r.stdout  # no points: no figure
     rows = (tmp_path / "run" / "frames.csv").read_text().splitlines()
     header = rows[0].split(",")
     for row in rows[1:]:
