@@ -57,6 +57,7 @@ SCHEMA_POSES_IN_FRAME = "foxglove.PosesInFrame"
 SCHEMA_SCENE_UPDATE = "foxglove.SceneUpdate"
 SCHEMA_POSE_WITH_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 SCHEMA_IMU = "sensor_msgs/msg/Imu"
+SCHEMA_NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
 SCHEMA_UWB_RANGE = "aerial_inspector.UwbRange"
 SCHEMA_UWB_RANGE_TRUTH = "aerial_inspector.UwbRangeTruth"
 SCHEMA_NAV_STATE = "aerial_inspector.NavState"
@@ -98,6 +99,7 @@ SUFFIX_TF = "/tf"
 SUFFIX_NAV_STATE = "/nav_state"
 SUFFIX_IMU = "/imu"
 SUFFIX_UWB = "/uwb"
+SUFFIX_GNSS = "/gnss"
 SUFFIX_PLANNED_PATH = "/planned_path"
 SUFFIX_TRUTH_POSE = "/pose"
 SUFFIX_TRUTH_UWB = "/uwb"
@@ -110,6 +112,7 @@ AGENT_CHANNELS: dict[str, ChannelSpec] = {
     SUFFIX_NAV_STATE: _json(SCHEMA_NAV_STATE),
     SUFFIX_IMU: _ros2(SCHEMA_IMU),
     SUFFIX_UWB: _json(SCHEMA_UWB_RANGE),
+    SUFFIX_GNSS: _ros2(SCHEMA_NAV_SAT_FIX),
     SUFFIX_PLANNED_PATH: _proto(SCHEMA_POSES_IN_FRAME),
 }
 TRUTH_AGENT_CHANNELS: dict[str, ChannelSpec] = {
@@ -136,6 +139,7 @@ class AgentTopics:
     nav_state: str
     imu: str
     uwb: str
+    gnss: str
     planned_path: str
     truth_pose: str
     truth_uwb: str
@@ -161,6 +165,7 @@ def agent_topics(agent: str) -> AgentTopics:
         nav_state=p + SUFFIX_NAV_STATE,
         imu=p + SUFFIX_IMU,
         uwb=p + SUFFIX_UWB,
+        gnss=p + SUFFIX_GNSS,
         planned_path=p + SUFFIX_PLANNED_PATH,
         truth_pose=tp + SUFFIX_TRUTH_POSE,
         truth_uwb=tp + SUFFIX_TRUTH_UWB,
@@ -436,6 +441,8 @@ _ROS2_DEPS = {
     "geometry_msgs/Point": "float64 x\nfloat64 y\nfloat64 z",
     "geometry_msgs/Quaternion": "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
     "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "sensor_msgs/NavSatStatus": "int8 STATUS_NO_FIX=-1\nint8 STATUS_FIX=0\nint8 STATUS_SBAS_FIX=1\n"
+    "int8 STATUS_GBAS_FIX=2\nint8 status\nuint16 SERVICE_GPS=1\nuint16 service",
 }
 
 
@@ -465,6 +472,15 @@ ROS2_MSGDEFS: dict[str, str] = {
         "geometry_msgs/Vector3 linear_acceleration\n"
         "float64[9] linear_acceleration_covariance",
         ("std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Quaternion", "geometry_msgs/Vector3"),
+    ),
+    # position_covariance: ENU at the fix, m², row-major; position_covariance_type 2 = diagonal known.
+    SCHEMA_NAV_SAT_FIX: _ros2_msgdef(
+        "uint8 COVARIANCE_TYPE_UNKNOWN=0\nuint8 COVARIANCE_TYPE_APPROXIMATED=1\n"
+        "uint8 COVARIANCE_TYPE_DIAGONAL_KNOWN=2\nuint8 COVARIANCE_TYPE_KNOWN=3\n"
+        "std_msgs/Header header\nsensor_msgs/NavSatStatus status\n"
+        "float64 latitude\nfloat64 longitude\nfloat64 altitude\n"
+        "float64[9] position_covariance\nuint8 position_covariance_type",
+        ("std_msgs/Header", "builtin_interfaces/Time", "sensor_msgs/NavSatStatus"),
     ),
 }
 

@@ -84,6 +84,19 @@ class RangeMeasurement:
 
 
 @dataclass(frozen=True)
+class GnssFix:
+    """One GNSS fix of the antenna (at the body origin), site frame. `status`: "single" (standalone),
+    "rtk" (carrier-phase fixed), "float" (RTK without a fixed solution) or "none" (no fix: NaN position).
+    `sigma_m`: the σ the receiver reports per site axis (x, y horizontal; z vertical)."""
+
+    t: float
+    position_m: F64
+    sigma_m: F64
+    status: str
+    satellites: int
+
+
+@dataclass(frozen=True)
 class NavEstimate:
     """Estimator output: what the controller flies on and what the log records."""
 
@@ -123,6 +136,8 @@ class LogSink(Protocol):
 
     def uwb_range(self, agent: str, meas: RangeMeasurement) -> None: ...
 
+    def gnss_fix(self, agent: str, fix: GnssFix) -> None: ...
+
     def estimate(self, agent: str, est: NavEstimate) -> None: ...
 
     def truth(self, agent: str, state: BodyState) -> None: ...
@@ -135,6 +150,9 @@ class NullSink:
         pass
 
     def uwb_range(self, agent: str, meas: RangeMeasurement) -> None:
+        pass
+
+    def gnss_fix(self, agent: str, fix: GnssFix) -> None:
         pass
 
     def estimate(self, agent: str, est: NavEstimate) -> None:

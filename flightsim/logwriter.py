@@ -63,7 +63,8 @@ from scipy.spatial.transform import Rotation
 from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.frames import RigidTransform
-from flightsim.interfaces import BodyState, ImuSample, NavEstimate, RangeMeasurement
+from aerial_common.geo import site_to_wgs84
+from flightsim.interfaces import BodyState, GnssFix, ImuSample, NavEstimate, RangeMeasurement
 
 __all__ = ["LogRates", "McapLogWriter", "SiteInfo"]
 
@@ -367,6 +368,29 @@ class McapLogWriter:
             self._uwb_queue[agent], (lc.sim_to_ns(meas.t_arrival, self._start_ns), self._uwb_seq, meas)
         )
         self._tick(agent, meas.t)
+
+    def gnss_fix(self, agent: str, fix: GnssFix) -> None:
+        """A NavSatFix on /<agent>/gnss: WGS84 through the site's georeference, the receiver's σ as a
+        diagonal ENU covariance (horizontal σ is the same on every horizontal axis, so the site axes' and
+        ENU's agree); a lost fix is STATUS_NO_FIX with NaN position and unknown covariance."""
+        geo = self.site.georeference
+        if geo is None:
+            raise ValueError("GNSS fixes need the site's georeference (SiteInfo.georeference)")
+        t_ns = self._tick(agent, fix.t)
+        lat, lon, h = site_to_wgs84(fix.position_m, geo)[0]
+        status = {"none": -1, "single": 0, "float": 0, "rtk": 2}[fix.status]  # 2: STATUS_GBAS_FIX (RTK)
+        known = status >= 0
+        sig = np.asarray(fix.sigma_m, float)
+        msg = {
+            "header": {"stamp": _ros_time(t_ns), "frame_id": lc.body_frame(agent)},
+            "status": {"status": status, "service": 1},
+            "latitude": float(lat),
+            "longitude": float(lon),
+            "altitude": float(h),
+            "position_covariance": np.diag(sig**2).ravel().tolist() if known else [0.0] * 9,
+            "position_covariance_type": 2 if known else 0,
+        }
+        self._files[agent].ros2(self._topics[agent].gnss, lc.SCHEMA_NAV_SAT_FIX, msg, t_ns)
 
     def estimate(self, agent: str, est: NavEstimate) -> None:
         t_ns = self._tick(agent, est.t)

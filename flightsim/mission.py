@@ -19,6 +19,7 @@ from flightsim.camera import CameraConfig
 from flightsim.coverage import CoverageConfig
 from flightsim.defects import DefectConfig
 from flightsim.eskf import EskfConfig
+from flightsim.gnss import GnssConfig
 from flightsim.imu import ImuConfig
 from flightsim.logwriter import LogRates
 from flightsim.mpc import MpcConfig
@@ -80,6 +81,7 @@ class MissionConfig:
     uwb: UwbConfig = spec(default_factory=UwbConfig)
     estimator: EskfConfig = spec(default_factory=EskfConfig)
     baro: BaroConfig = spec(default_factory=BaroConfig)
+    gnss: GnssConfig = spec(default_factory=GnssConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
     camera: CameraConfig = spec(default_factory=CameraConfig)
     scene: SceneConfig = spec(default_factory=SceneConfig)
@@ -102,6 +104,8 @@ class MissionConfig:
             raise ValueError(
                 "scene.anchors_m (the posts drawn) must equal uwb.anchors_m (the ranging anchors)"
             )
+        if self.gnss.enabled and self.georeference is None:
+            raise ValueError("gnss.enabled needs a [georeference] (the WGS84 position of the site origin)")
         if self.log.camera_rate_hz > self.camera.fps:
             raise ValueError(
                 f"log.camera_rate_hz = {self.log.camera_rate_hz:g} exceeds camera.fps = {self.camera.fps:g}"

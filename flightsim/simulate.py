@@ -23,6 +23,7 @@ from aerial_common.frames import rot_z, yaw_of
 from flightsim.attitude import AttitudeController
 from flightsim.baro import Barometer
 from flightsim.eskf import Eskf, with_imu_noise
+from flightsim.gnss import GnssReceiver
 from flightsim.imu import Imu
 from flightsim.interfaces import AttitudeCommand, BodyState, LogSink, NavEstimate, NullSink, WindField
 from flightsim.mission import MissionConfig
@@ -84,6 +85,7 @@ class AgentRun:
     ekf: Eskf
     wind: WindField  # each agent's own turbulence stream (one Dryden series per vehicle)
     baro: Barometer | None = None
+    gnss: GnssReceiver | None = None
     t_start: float | None = None  # sim time the reference starts (armed)
     finished: bool = False
     rotor_cmd: F64 = field(default_factory=lambda: np.zeros(6))
@@ -157,6 +159,8 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
     agents = []
     for agent_plan, rng in zip(plan.agents, streams):
         imu_rng, uwb_rng, wind_rng, baro_rng = rng.spawn(4)
+        # The receiver's stream is spawned after the others, so a mission without GNSS flies as before.
+        gnss = GnssReceiver(cfg.gnss, rng.spawn(1)[0], scene=scene) if cfg.gnss.enabled else None
         initial = _initial_state(agent_plan)
         yaw0 = yaw_of(initial.world_from_body)
         agents.append(
@@ -175,6 +179,7 @@ def build_agents(cfg: MissionConfig, structure: Structure, plan: MissionPlan) ->
                 uwb=UwbRanging(cfg.uwb, uwb_rng, scene=scene),
                 wind=make_wind(cfg.wind, wind_rng),
                 baro=Barometer(cfg.baro, baro_rng, initial.position_m[2]) if cfg.baro.enabled else None,
+                gnss=gnss,
                 ekf=Eskf(
                     with_imu_noise(cfg.estimator, cfg.imu), cfg.uwb.anchors_array_m, initial_yaw_rad=yaw0
                 ),
@@ -296,6 +301,8 @@ def simulate(
                 sink.uwb_range(a.name, meas)
             if a.baro is not None and (height := a.baro.measure(state)) is not None:
                 a.ekf.update_height(height)
+            if a.gnss is not None and (fix := a.gnss.measure(t, state.position_m)) is not None:
+                sink.gnss_fix(a.name, fix)  # logged for the offline smoother; the onboard filter flies on UWB
 
             if not a.ekf.is_initialised:
                 a.rotor_cmd = np.zeros(6)

@@ -60,6 +60,7 @@ __all__ = [
     "ChannelInfo",
     "ImageMsg",
     "ImuMsg",
+    "NavSatFixMsg",
     "LogIndex",
     "McapLog",
     "PoseMsg",
@@ -82,6 +83,7 @@ KIND_TRANSFORM = "transform"
 KIND_PATH = "path"  # a planned path: a list of poses in one message
 KIND_IMU = "imu"  # gyro + specific force in the body frame
 KIND_RANGE = "range"  # one UWB two-way range to one anchor (the log contract's own JSON schema)
+KIND_GNSS = "gnss"  # one WGS84 position fix (sensor_msgs/NavSatFix)
 
 _SCHEMA_KINDS: dict[str, str] = {
     "foxglove.CompressedImage": KIND_IMAGE,
@@ -102,6 +104,7 @@ _SCHEMA_KINDS: dict[str, str] = {
     "nav_msgs/Path": KIND_PATH,
     "sensor_msgs/Imu": KIND_IMU,
     "aerial_inspector.UwbRange": KIND_RANGE,
+    "sensor_msgs/NavSatFix": KIND_GNSS,
 }
 # Preference among pose sources of one agent: a covariance beats none, a pose message beats a transform.
 _POSE_RANK = {
@@ -294,6 +297,23 @@ class RangeMsg:
 
 
 @dataclass(frozen=True)
+class NavSatFixMsg:
+    """One GNSS fix of the antenna on `frame_id`: WGS84 latitude, longitude (deg), ellipsoidal height (m);
+    `status` as NavSatStatus (-1 no fix, 0 fix, 1 SBAS, 2 GBAS/RTK); `covariance` (3x3, ENU, m²) or None
+    when the message says it is unknown."""
+
+    topic: str
+    log_ns: int
+    stamp_ns: int
+    frame_id: str
+    status: int
+    latitude_deg: float
+    longitude_deg: float
+    height_m: float
+    covariance: F64 | None
+
+
+@dataclass(frozen=True)
 class BadMsg:
     """A message that did not decode; `kind` is what its channel should have carried."""
 
@@ -304,8 +324,9 @@ class BadMsg:
 
 
 LogMessage = (
-    ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | PathMsg | ImuMsg | RangeMsg | BadMsg
-)
+    ImageMsg | RawImageMsg | CalibrationMsg | PoseMsg | TransformMsg | PathMsg | ImuMsg | RangeMsg
+    | NavSatFixMsg | BadMsg
+)  # fmt: skip
 
 
 @dataclass
@@ -472,6 +493,16 @@ def _normalise(topic: str, schema: str, log_ns: int, msg: Any) -> list[LogMessag
             RangeMsg(
                 topic, log_ns, t, str(_g(msg, "tag_frame_id", "")), int(_g(msg, "anchor_id")),
                 float(_g(msg, "range_m")), float(_g(msg, "sigma_m")),
+            )
+        ]  # fmt: skip
+    if schema == "sensor_msgs/NavSatFix":
+        cov = np.asarray(list(_g(msg, "position_covariance")), dtype=float)
+        known = int(_g(msg, "position_covariance_type", 0)) > 0 and cov.size == 9
+        return [
+            NavSatFixMsg(
+                topic, log_ns, t, _frame(msg), int(_g(_g(msg, "status"), "status")),
+                float(_g(msg, "latitude")), float(_g(msg, "longitude")), float(_g(msg, "altitude")),
+                cov.reshape(3, 3) if known else None,
             )
         ]  # fmt: skip
     if schema in ("foxglove.FrameTransforms", "tf2_msgs/TFMessage"):

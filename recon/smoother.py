@@ -1,4 +1,5 @@
-"""UWB-inertial batch smoother: every IMU sample and every UWB range of a flight in one factor graph.
+"""UWB-inertial batch smoother: every IMU sample, every UWB range and every GNSS fix of a flight in one
+factor graph.
 
 The logged estimate comes from a causal filter: each pose saw only the measurements before it, and the
 filter does not know the anchors' range biases or which ranges the structure blocked. Offline we have the
@@ -16,10 +17,13 @@ of decimetres to metres):
   1. the line from the tag to the anchor passes through the log's structure model (map-aided NLOS);
   2. the range is more than `range_gate_m` from the logged estimate's;
   3. after a first solve, the range is more than `regate_sigma` σ from that solution's.
-Accepted ranges carry a Huber loss. The solve is Gauss-Newton on GTSAM's sparse elimination (a step-halving
-guard is ours: `gtsam.GaussNewtonOptimizer` runs ~100x slower with Python range factors).
+Accepted ranges carry a Huber loss. GNSS fixes (when the log has them) are `gtsam.GPSFactor`s on the nearest
+knot's pose, the fix carried to the knot's time by the initial velocity, each weighted by the covariance
+the receiver reported and robust (Huber); a fix without a solution (NO_FIX) is dropped. The solve is
+Gauss-Newton on GTSAM's sparse elimination (a step-halving guard is ours: `gtsam.GaussNewtonOptimizer` runs
+~100x slower with Python range factors).
 
-Frames: site frame (z up, m); body FLU; the IMU and the UWB tag at the body origin (log contract);
+Frames: site frame (z up, m); body FLU; the IMU, the UWB tag and the GNSS antenna at the body origin;
 covariances out in the log's convention (position, then rotation about the site axes).
 """
 
@@ -40,6 +44,8 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from aerial_common.config import spec
+from aerial_common.geo import enu_from_site, wgs84_to_site
+from aerial_common.logcontract import Georeference
 from recon import mcap_reader as mr
 from recon.poses import PoseTrack
 
@@ -66,6 +72,11 @@ class SmootherConfig:
     range_gate_m: float = spec(0.3, lo=0.01, hi=100.0, doc="drop ranges this far from the logged estimate's")
     regate_sigma: float = spec(3.5, lo=0.0, hi=100.0, doc="re-solve without ranges beyond this σ (0: off)")
     huber_k: float = spec(1.345, lo=0.1, hi=100.0, doc="Huber threshold of a range residual, in σ")
+    gnss: bool = spec(True, doc="fuse the log's GNSS fixes (NavSatFix) when it has them")
+    gnss_huber_k: float = spec(1.345, lo=0.1, hi=100.0, doc="Huber threshold of a GNSS residual, in σ")
+    gnss_unknown_sigma_m: float = spec(
+        3.0, lo=0.01, hi=100.0, doc="σ per axis of a fix that reports no covariance (vertical 1.5×)"
+    )
     max_iterations: int = spec(20, lo=1, hi=200)
     min_ranges: int = spec(50, lo=1, hi=10**9, doc="fewer accepted ranges: keep the logged estimate")
 
@@ -103,6 +114,35 @@ class RangeSeries:
             np.array([m.range_m for m in msgs], dtype=float),
             np.array([m.sigma_m for m in msgs], dtype=float),
         )
+
+
+@dataclass(frozen=True)
+class GnssSeries:
+    t_ns: NDArray[np.int64]  # (G,) fix times
+    position_m: F64  # (G, 3) site frame
+    covariance: F64  # (G, 3, 3) site axes, m²
+
+    @staticmethod
+    def from_messages(
+        msgs: Sequence[mr.NavSatFixMsg], georef: Georeference, unknown_sigma_m: float
+    ) -> GnssSeries:
+        """The fixes with a solution (status ≥ 0, finite), in the site frame of `georef`; a fix without a
+        covariance gets `unknown_sigma_m` (1.5× vertically). ENU covariances are turned to the site axes."""
+        ok = [
+            m
+            for m in msgs
+            if m.status >= 0 and np.isfinite([m.latitude_deg, m.longitude_deg, m.height_m]).all()
+        ]
+        lla = np.array([[m.latitude_deg, m.longitude_deg, m.height_m] for m in ok], dtype=float).reshape(
+            -1, 3
+        )
+        pos = wgs84_to_site(lla, georef) if ok else np.zeros((0, 3))
+        r = enu_from_site(georef.heading_deg)  # enu = R site, so C_site = Rᵀ C_enu R
+        unknown = np.diag([unknown_sigma_m**2] * 2 + [(1.5 * unknown_sigma_m) ** 2])
+        cov = np.array([r.T @ (unknown if m.covariance is None else m.covariance) @ r for m in ok]).reshape(
+            -1, 3, 3
+        )
+        return GnssSeries(np.array([m.stamp_ns for m in ok], dtype=np.int64), pos, cov)
 
 
 @dataclass(frozen=True)
@@ -189,9 +229,11 @@ def smooth_trajectory(
     query_ns: NDArray[np.int64],
     cfg: SmootherConfig,
     blocker: Blocker | None = None,
+    gnss: GnssSeries | None = None,
 ) -> SmoothedPoses | None:
-    """The flight re-estimated from its IMU and ranges, sampled at `query_ns`; None (with nothing
-    changed) when the data cannot carry a solve: no IMU overlap, or fewer than `min_ranges` ranges left."""
+    """The flight re-estimated from its IMU, ranges and GNSS fixes (if given and `cfg.gnss`), sampled at
+    `query_ns`; None (with nothing changed) when the data cannot carry a solve: no IMU overlap, or fewer
+    than `min_ranges` ranges left and as few GNSS fixes."""
     started = time.perf_counter()
     t0 = int(max(estimate.t_ns[0], imu.t_ns[0]))
     t1 = int(min(estimate.t_ns[-1], imu.t_ns[-1]))
@@ -280,7 +322,13 @@ def smooth_trajectory(
         "ranges_blocked_by_structure": int(blocked.sum()),
         "ranges_gated": int(gated.sum()),
     }
-    if int(keep.sum()) < cfg.min_ranges:
+    g_rows = np.zeros(0, dtype=np.intp)
+    if gnss is not None and cfg.gnss:
+        tg = (gnss.t_ns - t0) * 1e-9
+        g_rows = np.nonzero((tg >= 0.0) & (tg <= ks[-1]))[0]
+        report["gnss_fixes"] = int(gnss.t_ns.size)
+        report["gnss_used"] = int(g_rows.size)
+    if int(keep.sum()) < cfg.min_ranges and g_rows.size < cfg.min_ranges:
         report["skipped"] = f"{int(keep.sum())} ranges left (< {cfg.min_ranges})"
         return None
     est_bias = cfg.range_bias_sigma_m > 0
@@ -289,6 +337,8 @@ def smooth_trajectory(
         for a in sorted({int(a) for a in ranges.anchor_id[idx[keep]]}):
             values.insert(A(a), np.zeros(1))
             graph.add(gtsam.PriorFactorVector(A(a), np.zeros(1), bias_noise))
+    if g_rows.size:
+        _add_gnss(graph, gnss, g_rows, ks, v0, t0, cfg.gnss_huber_k)
     n_base = graph.size()
     noise_cache: dict[float, Any] = {}
     range_rows = np.nonzero(keep)[0]
@@ -305,7 +355,7 @@ def smooth_trajectory(
     result, its = _solve(graph, values, cfg.max_iterations)
     report["iterations"] = its
     regated = 0
-    if cfg.regate_sigma > 0:
+    if cfg.regate_sigma > 0 and range_rows.size:
         pos = np.array([result.atPose3(X(int(k))).translation() for k in kk[range_rows]])
         vel = np.array([result.atVector(V(int(k))) for k in kk[range_rows]])
         ids = ranges.anchor_id[idx[range_rows]]
@@ -363,6 +413,23 @@ def smooth_trajectory(
         estimate.child_frame_id,
     )
     return SmoothedPoses(inside, pos_q, Rotation.from_matrix(rot_q), cov_q, report, track)
+
+
+def _add_gnss(
+    graph: Any, gnss: GnssSeries, rows: NDArray[np.intp], ks: F64, v0: F64, t0: int, k: float
+) -> None:
+    """A GPSFactor per fix on the nearest knot: the fix carried to the knot's time by the initial velocity
+    (a knot is at most half an interval away: a few centimetres at flight speed, an RTK fix's whole σ)."""
+    tg = (gnss.t_ns[rows] - t0) * 1e-9
+    n = ks.size
+    kk = np.clip(np.searchsorted(ks, tg), 1, n - 1)
+    kk = np.where(np.abs(ks[kk - 1] - tg) <= np.abs(ks[kk] - tg), kk - 1, kk)
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(k)
+    for row, knot, t in zip(rows, kk, tg):
+        cov = 0.5 * (gnss.covariance[row] + gnss.covariance[row].T) + np.eye(3) * 1e-8
+        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(cov))
+        at_knot = gnss.position_m[row] - v0[knot] * (t - ks[knot])
+        graph.add(gtsam.GPSFactor(X(int(knot)), gtsam.Point3(*at_knot), noise))
 
 
 def structure_blocker_from_ply(ply: bytes) -> Blocker:
