@@ -46,6 +46,7 @@ from recon.layout import InputLog, RunLayout
 from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
 from recon.smoother import (
     Blocker,
+    GnssSeries,
     ImuSeries,
     RangeSeries,
     SmoothedPoses,
@@ -176,6 +177,7 @@ class _AgentData:
     planned: mr.PathMsg | None = None  # the latest plan
     imu: list[mr.ImuMsg] = field(default_factory=list)
     ranges: list[mr.RangeMsg] = field(default_factory=list)
+    gnss: list[mr.NavSatFixMsg] = field(default_factory=list)
     smoothed: PoseTrack | None = None  # the smoother's whole flight, when it ran
 
 
@@ -272,7 +274,8 @@ def ingest(
             rep["frames"] = 0
             agent_reports.append(rep)
             continue
-        fr, tr, r = _agent_frames(ad, b_from_c, t0_ns, has_priors, cfg, warn, anchors, blocker)
+        gnss = _gnss_series(ad, site, cfg.smoother, warn)
+        fr, tr, r = _agent_frames(ad, b_from_c, t0_ns, has_priors, cfg, warn, anchors, blocker, gnss)
         for f in {im.rel_path for im in ad.images} - {f.image_path for f in fr}:
             (tmp / f).unlink(missing_ok=True)
         frames.extend(fr)
@@ -393,6 +396,7 @@ def _read_log(
     by_path = defaultdict(list)
     by_imu = defaultdict(list)
     by_range = defaultdict(list)
+    by_gnss = defaultdict(list)
     for ad in data.values():
         s = ad.source
         if s.calibration_topic:
@@ -406,9 +410,11 @@ def _read_log(
         if cfg.smoother.enabled and s.imu_topic and s.range_topic:
             by_imu[s.imu_topic].append(ad)
             by_range[s.range_topic].append(ad)
+            if cfg.smoother.gnss and s.gnss_topic:
+                by_gnss[s.gnss_topic].append(ad)
     stat_topics = set(static_topics(index))
     topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | set(by_path) | stat_topics
-    topics |= set(by_imu) | set(by_range)
+    topics |= set(by_imu) | set(by_range) | set(by_gnss)
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
     with mr.McapLog(path) as log:
@@ -456,6 +462,9 @@ def _read_log(
             elif isinstance(m, mr.RangeMsg):
                 for ad in by_range.get(m.topic, ()):
                     ad.ranges.append(m)
+            elif isinstance(m, mr.NavSatFixMsg):
+                for ad in by_gnss.get(m.topic, ()):
+                    ad.gnss.append(m)
         rr = log.read_report
         ply = log.attachment(lc.ATTACHMENT_STRUCTURE_PLY)
         dfs: list[dict[str, Any]] = []
@@ -549,6 +558,19 @@ def _structure_blocker(ply: bytes, log: Path, warn: Callable[[str], None]) -> Bl
         return None
 
 
+def _gnss_series(
+    ad: _AgentData, site: lc.SiteInfo | None, cfg: SmootherConfig, warn: Callable[[str], None]
+) -> GnssSeries | None:
+    """The agent's GNSS fixes in the site frame, or None: none logged, or no georeference to place them."""
+    if not ad.gnss:
+        return None
+    if site is None or site.georeference is None:
+        where = f"{ad.source.log}: {ad.source.gnss_topic}"
+        warn(f"{where}: no site georeference to place the GNSS fixes; they are ignored")
+        return None
+    return GnssSeries.from_messages(ad.gnss, site.georeference, cfg.gnss_unknown_sigma_m)
+
+
 def _smoothed(
     ad: _AgentData,
     track: PoseTrack,
@@ -557,6 +579,7 @@ def _smoothed(
     anchors: dict[int, F64],
     blocker: Blocker | None,
     warn: Callable[[str], None],
+    gnss: GnssSeries | None = None,
 ) -> tuple[SmoothedPoses | None, dict[str, Any]]:
     """The smoothed poses at `query_ns` (None when the log cannot carry the smoother) and its report."""
     s = ad.source
@@ -566,7 +589,7 @@ def _smoothed(
         return None, {"used": False, "reason": "no anchor positions (site metadata)"}
     imu_series, ranges = ImuSeries.from_messages(ad.imu), RangeSeries.from_messages(ad.ranges)
     try:
-        sm = smooth_trajectory(track, imu_series, ranges, anchors, query_ns, cfg.smoother, blocker)
+        sm = smooth_trajectory(track, imu_series, ranges, anchors, query_ns, cfg.smoother, blocker, gnss)
     except RuntimeError as exc:  # GTSAM: an indeterminate system (e.g. ranges to too few anchors)
         warn(f"{s.log}: agent {s.agent}: the UWB-inertial smoother failed ({exc}); the logged poses are kept")
         return None, {"used": False, "reason": str(exc)}
@@ -585,6 +608,7 @@ def _agent_frames(
     warn: Callable[[str], None],
     anchors: dict[int, F64] | None = None,
     blocker: Blocker | None = None,
+    gnss: GnssSeries | None = None,
 ) -> tuple[list[FrameRecord], dict[str, list[list[float]]], dict[str, Any]]:
     s = ad.source
     images = sorted(ad.images, key=lambda im: im.stamp_ns)
@@ -608,7 +632,7 @@ def _agent_frames(
         r = rot.as_matrix()
         if cfg.smoother.enabled:
             q_ns = stamps + offset_ns
-            sm, report["smoother"] = _smoothed(ad, track, q_ns, cfg, anchors or {}, blocker, warn)
+            sm, report["smoother"] = _smoothed(ad, track, q_ns, cfg, anchors or {}, blocker, warn, gnss)
             if sm is not None:
                 ad.smoothed = sm.track
                 estimator_from_cam = np.tile(np.eye(4), (len(images), 1, 1))

@@ -42,6 +42,7 @@ class AgentSource:
     path_topic: str | None = None  # the planned path (PosesInFrame / nav_msgs/Path), for review
     imu_topic: str | None = None  # sensor_msgs/Imu: with the ranges, for the UWB-inertial smoother
     range_topic: str | None = None  # aerial_inspector.UwbRange
+    gnss_topic: str | None = None  # sensor_msgs/NavSatFix, fused by the smoother
 
     def to_dict(self) -> dict[str, Any]:
         return {k: str(v) if isinstance(v, Path) else v for k, v in self.__dict__.items()}
@@ -145,6 +146,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
     paths = [c for c in index.of_kind(mr.KIND_PATH) if c.count > 0 and not is_truth(c.topic)]
     imus = [c for c in index.of_kind(mr.KIND_IMU) if c.count > 0 and not is_truth(c.topic)]
     ranges = [c for c in index.of_kind(mr.KIND_RANGE) if c.count > 0 and not is_truth(c.topic)]
+    fixes = [c for c in index.of_kind(mr.KIND_GNSS) if c.count > 0 and not is_truth(c.topic)]
     truth_on = index.metadata.get(lc.METADATA_GROUND_TRUTH, {}).get("ground_truth") == "true"
     recorded = _recording_agents(index)
 
@@ -156,6 +158,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
         planned = _pick(img.topic, paths, single, lambda c: 0)
         imu = _pick(img.topic, imus, single, lambda c: 0)
         rng = _pick(img.topic, ranges, single, lambda c: 0)
+        fix = _pick(img.topic, fixes, single, lambda c: 0)
         if ns and (not single or (pose and namespace(pose.topic) == ns) or ns in recorded):
             agent = ns
         elif len(recorded) == 1:
@@ -181,6 +184,7 @@ def plan_sources(index: mr.LogIndex, cfg: IngestConfig) -> list[AgentSource]:
                 path_topic=planned.topic if planned else None,
                 imu_topic=imu.topic if imu else None,
                 range_topic=rng.topic if rng else None,
+                gnss_topic=fix.topic if fix else None,
             )
         )
     names = [s.agent for s in out]

@@ -134,3 +134,23 @@ def test_smoother_fuses_gnss_where_the_ranges_are_too_few() -> None:
     e_uwb, e_fused = _rmse(uwb.position_m - p_true), _rmse(fused.position_m - p_true)
     assert fused.report["gnss_used"] == 100
     assert e_fused < 0.03 and e_fused < 0.5 * e_uwb, (e_fused, e_uwb)
+
+
+@pytest.mark.slow  # a full ingest of a 20 s flight
+def test_ingest_fuses_the_logged_fixes(tmp_path: Path) -> None:
+    from recon.ingest import IngestConfig, ingest
+    from recon.layout import RunLayout
+    from tests.test_smoother import _write_log
+
+    fl = synthetic_flight(np.random.default_rng(3), duration_s=20.0)
+    t_fix = np.arange(0.0, 20.0, 0.2)
+    p_fix = truth_at(t_fix)[0] + np.random.default_rng(7).normal(0.0, 0.02, (t_fix.size, 3))
+    fixes = [GnssFix(t, p, np.array([0.02, 0.02, 0.02]), "rtk", 12) for t, p in zip(t_fix, p_fix)]
+    fixes[5] = GnssFix(fixes[5].t, np.full(3, np.nan), np.full(3, np.nan), "none", 3)
+    log = tmp_path / "gnss.mcap"
+    _write_log(log, fl, site=lc.SiteInfo(**{**SITE.__dict__, "georeference": GEO}), gnss=fixes)
+    out = ingest([log], RunLayout(tmp_path / "run"), IngestConfig())
+    (agent,) = out.report["agents"]
+    assert agent["gnss_topic"] == "/agent1/gnss"
+    rep = agent["smoother"]
+    assert rep["used"] and rep["gnss_fixes"] == 99 and rep["gnss_used"] == 99  # the NO_FIX one is dropped

@@ -151,11 +151,13 @@ def test_too_little_data_is_refused(flight) -> None:
     assert smooth_trajectory(est, short, rng, ANCHORS, _ns([5.0]), SmootherConfig()) is None
 
 
-def _write_log(path: Path, fl: dict) -> None:
+def _write_log(path: Path, fl: dict, site=SITE, gnss: list | None = None) -> None:  # noqa: ANN001
+    """The synthetic flight as a contract log; `gnss`: GnssFix records to log too (needs a georeferenced
+    `site`)."""
     rates = LogRates(estimate_hz=0.0, nav_state_hz=0.0, truth_hz=0.0, imu_hz=0.0)
     rng = np.random.default_rng(0)
     with McapLogWriter(
-        path, site=SITE, agents=["agent1"], ground_truth=True, attitude_error_frame="site", rates=rates
+        path, site=site, agents=["agent1"], ground_truth=True, attitude_error_frame="site", rates=rates
     ) as log:
         log.structure_model(TOWER)
         log.camera_calibration("agent1", 0.0, K, D, W, H)
@@ -165,7 +167,8 @@ def _write_log(path: Path, fl: dict) -> None:
             [(t, 0, i) for i, t in enumerate(fl["t_imu"])]
             + [(t, 1, i) for i, t in enumerate(fl["t_rng"])]
             + [(t, 2, i) for i, t in enumerate(fl["t_est"])]
-            + [(t, 3, i) for i, t in enumerate(np.arange(2.5, 38.0, 1.0))]
+            + [(t, 3, i) for i, t in enumerate(np.arange(2.5, fl["t_imu"][-1] - 1.99, 1.0))]
+            + [(f.t, 4, i) for i, f in enumerate(gnss or [])]
         )
         for t, kind, i in sorted(events):
             if kind == 0:
@@ -178,8 +181,10 @@ def _write_log(path: Path, fl: dict) -> None:
                 log.estimate("agent1", NavEstimate(t, p, np.zeros(3), r, np.zeros(3), np.zeros(3), est_cov))
                 tp, _, tr = truth_at(np.array([t]))
                 log.truth("agent1", BodyState(t=t, position_m=tp[0], world_from_body=tr[0].as_matrix()))
-            else:
+            elif kind == 3:
                 log.image("agent1", t, noise_jpeg(rng))
+            else:
+                log.gnss_fix("agent1", gnss[i])
 
 
 def test_ingest_smooths_the_priors_and_keeps_the_estimator_pose(tmp_path: Path, flight) -> None:
