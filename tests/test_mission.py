@@ -48,7 +48,7 @@ def _tiny(tmp_path: Path, extra: str = "") -> Path:
     return p
 
 
-@pytest.mark.parametrize("name", ["tower", "blade", "sample"])
+@pytest.mark.parametrize("name", ["tower", "blade", "blade-gnss", "sample"])
 def test_shipped_configs_load(name):
     cfg = load_mission(ROOT / "configs" / f"{name}.toml")
     assert cfg.planner.camera_aperture_deg == pytest.approx(cfg.camera.vfov_deg)
