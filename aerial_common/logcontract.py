@@ -58,6 +58,8 @@ SCHEMA_SCENE_UPDATE = "foxglove.SceneUpdate"
 SCHEMA_POSE_WITH_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 SCHEMA_IMU = "sensor_msgs/msg/Imu"
 SCHEMA_NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
+# NavSatStatus.status of a simulated receiver's solution: no fix, standalone, RTK float, RTK fixed (GBAS).
+NAV_SAT_STATUS = {"none": -1, "single": 0, "float": 0, "rtk": 2}
 SCHEMA_UWB_RANGE = "aerial_inspector.UwbRange"
 SCHEMA_UWB_RANGE_TRUTH = "aerial_inspector.UwbRangeTruth"
 SCHEMA_NAV_STATE = "aerial_inspector.NavState"

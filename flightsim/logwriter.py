@@ -378,7 +378,7 @@ class McapLogWriter:
             raise ValueError("GNSS fixes need the site's georeference (SiteInfo.georeference)")
         t_ns = self._tick(agent, fix.t)
         lat, lon, h = site_to_wgs84(fix.position_m, geo)[0]
-        status = {"none": -1, "single": 0, "float": 0, "rtk": 2}[fix.status]  # 2: STATUS_GBAS_FIX (RTK)
+        status = lc.NAV_SAT_STATUS[fix.status]
         known = status >= 0
         sig = np.asarray(fix.sigma_m, float)
         msg = {

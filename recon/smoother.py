@@ -17,9 +17,10 @@ of decimetres to metres):
   1. the line from the tag to the anchor passes through the log's structure model (map-aided NLOS);
   2. the range is more than `range_gate_m` from the logged estimate's;
   3. after a first solve, the range is more than `regate_sigma` σ from that solution's.
-Accepted ranges carry a Huber loss. GNSS fixes (when the log has them) are `gtsam.GPSFactor`s on the nearest
-knot's pose, the fix carried to the knot's time by the initial velocity, each weighted by the covariance
-the receiver reported and robust (Huber); a fix without a solution (NO_FIX) is dropped. The solve is
+Accepted ranges carry a Huber loss. GNSS fixes (when the log has them) are position factors on the nearest
+knot's pose, the fix carried to the knot's time by the initial velocity, robust (Huber), weighted by the
+covariance the receiver reported, of which a share is a slow error state shared by neighbouring fixes
+(`_add_gnss`); a fix without a solution (NO_FIX) is dropped. The solve is
 Gauss-Newton on GTSAM's sparse elimination (a step-halving guard is ours: `gtsam.GaussNewtonOptimizer` runs
 ~100x slower with Python range factors).
 
@@ -39,7 +40,7 @@ from typing import Any
 import gtsam
 import numpy as np
 import trimesh
-from gtsam.symbol_shorthand import A, B, V, X
+from gtsam.symbol_shorthand import A, B, G, V, X
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
@@ -77,6 +78,11 @@ class SmootherConfig:
     gnss_unknown_sigma_m: float = spec(
         3.0, lo=0.01, hi=100.0, doc="σ per axis of a fix that reports no covariance (vertical 1.5×)"
     )
+    gnss_bias_share: float = spec(
+        0.8, lo=0.0, hi=0.99, doc="share of a fix's variance that is a slow error shared by its neighbours"
+    )
+    gnss_bias_interval_s: float = spec(5.0, lo=0.5, hi=600.0, doc="spacing of the slow GNSS error's states")
+    gnss_bias_correlation_s: float = spec(60.0, lo=1.0, hi=3600.0, doc="correlation time of that error")
     max_iterations: int = spec(20, lo=1, hi=200)
     min_ranges: int = spec(50, lo=1, hi=10**9, doc="fewer accepted ranges: keep the logged estimate")
 
@@ -338,7 +344,7 @@ def smooth_trajectory(
             values.insert(A(a), np.zeros(1))
             graph.add(gtsam.PriorFactorVector(A(a), np.zeros(1), bias_noise))
     if g_rows.size:
-        _add_gnss(graph, gnss, g_rows, ks, v0, t0, cfg.gnss_huber_k)
+        _add_gnss(graph, values, gnss, g_rows, ks, v0, t0, cfg)
     n_base = graph.size()
     noise_cache: dict[float, Any] = {}
     range_rows = np.nonzero(keep)[0]
@@ -415,21 +421,64 @@ def smooth_trajectory(
     return SmoothedPoses(inside, pos_q, Rotation.from_matrix(rot_q), cov_q, report, track)
 
 
+def _gnss_bias_factor(keys: list[int], noise: Any, z_m: F64) -> Any:
+    """z = p_k + b_j: the fix as the knot's position plus the slow GNSS error state. ∂p = R ∂v."""
+
+    def error(this: Any, values: Any, jac: list[F64] | None) -> F64:
+        pose = values.atPose3(this.keys()[0])
+        bias = values.atVector(this.keys()[1])
+        if jac is not None:
+            jac[0] = np.hstack([np.zeros((3, 3)), pose.rotation().matrix()])
+            jac[1] = np.eye(3)
+        return pose.translation() + bias - z_m
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
 def _add_gnss(
-    graph: Any, gnss: GnssSeries, rows: NDArray[np.intp], ks: F64, v0: F64, t0: int, k: float
+    graph: Any,
+    values: Any,
+    gnss: GnssSeries,
+    rows: NDArray[np.intp],
+    ks: F64,
+    v0: F64,
+    t0: int,
+    cfg: SmootherConfig,
 ) -> None:
-    """A GPSFactor per fix on the nearest knot: the fix carried to the knot's time by the initial velocity
-    (a knot is at most half an interval away: a few centimetres at flight speed, an RTK fix's whole σ)."""
+    """One factor per fix on the nearest knot, the fix carried to the knot's time by the initial velocity
+    (a knot is at most half an interval away: a few centimetres at flight speed, an RTK fix's whole σ).
+
+    A receiver's error is mostly slow (multipath, atmosphere, orbits: correlated over a minute), so fixes
+    a fifth of a second apart are not independent: weighting each by its full covariance would let five
+    fixes a second pull the flight towards a wandering offset. With `gnss_bias_share` > 0 that share of
+    the variance is a state of its own (every `gnss_bias_interval_s`, a random walk whose step matches a
+    Gauss–Markov process of `gnss_bias_correlation_s`, its size from the fixes' median covariance), and
+    each fix carries the rest. Without it, each fix is a plain `gtsam.GPSFactor`."""
     tg = (gnss.t_ns[rows] - t0) * 1e-9
     n = ks.size
     kk = np.clip(np.searchsorted(ks, tg), 1, n - 1)
     kk = np.where(np.abs(ks[kk - 1] - tg) <= np.abs(ks[kk] - tg), kk - 1, kk)
-    huber = gtsam.noiseModel.mEstimator.Huber.Create(k)
-    for row, knot, t in zip(rows, kk, tg):
-        cov = 0.5 * (gnss.covariance[row] + gnss.covariance[row].T) + np.eye(3) * 1e-8
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.gnss_huber_k)
+    share = cfg.gnss_bias_share
+    cov_all = 0.5 * (gnss.covariance[rows] + np.swapaxes(gnss.covariance[rows], 1, 2))
+    if share > 0.0:
+        jb = np.rint((tg - tg[0]) / cfg.gnss_bias_interval_s).astype(int)
+        c_bias = share * np.median(cov_all, axis=0) + np.eye(3) * 1e-8
+        phi = math.exp(-cfg.gnss_bias_interval_s / cfg.gnss_bias_correlation_s)
+        graph.add(gtsam.PriorFactorVector(G(0), np.zeros(3), gtsam.noiseModel.Gaussian.Covariance(c_bias)))
+        step = gtsam.noiseModel.Gaussian.Covariance(c_bias * (1.0 - phi * phi))
+        for j in range(int(jb.max()) + 1):
+            values.insert(G(j), np.zeros(3))
+            if j:
+                graph.add(gtsam.BetweenFactorVector(G(j - 1), G(j), np.zeros(3), step))
+    for i, (row, knot, t) in enumerate(zip(rows, kk, tg)):
+        cov = (1.0 - share) * cov_all[i] + np.eye(3) * 1e-8
         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Gaussian.Covariance(cov))
         at_knot = gnss.position_m[row] - v0[knot] * (t - ks[knot])
-        graph.add(gtsam.GPSFactor(X(int(knot)), gtsam.Point3(*at_knot), noise))
+        if share > 0.0:
+            graph.add(_gnss_bias_factor([X(int(knot)), G(int(jb[i]))], noise, at_knot))
+        else:
+            graph.add(gtsam.GPSFactor(X(int(knot)), gtsam.Point3(*at_knot), noise))
 
 
 def structure_blocker_from_ply(ply: bytes) -> Blocker:

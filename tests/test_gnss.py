@@ -4,6 +4,7 @@ log records read back into the site frame, and the smoother fusing the fixes wit
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -134,6 +135,26 @@ def test_smoother_fuses_gnss_where_the_ranges_are_too_few() -> None:
     e_uwb, e_fused = _rmse(uwb.position_m - p_true), _rmse(fused.position_m - p_true)
     assert fused.report["gnss_used"] == 100
     assert e_fused < 0.03 and e_fused < 0.5 * e_uwb, (e_fused, e_uwb)
+
+
+def test_a_slow_gnss_offset_does_not_pull_a_good_uwb_solution() -> None:
+    est, imu, ranges = _inputs(synthetic_flight(np.random.default_rng(3), duration_s=20.0))
+    q_t = np.arange(2.0, 18.0, 1.0)
+    p_true = truth_at(q_t)[0]
+    t_fix = np.arange(0.0, 20.0, 0.2)
+    # A standalone receiver: 1 m σ reported, the error one slow offset of that size (plus a little noise).
+    rng = np.random.default_rng(8)
+    p_fix = truth_at(t_fix)[0] + [0.8, -0.6, 1.0] + rng.normal(0.0, 0.1, (t_fix.size, 3))
+    gnss = GnssSeries(_ns(t_fix), p_fix, np.tile(np.eye(3), (t_fix.size, 1, 1)))
+    cfg = SmootherConfig()
+    uwb = smooth_trajectory(est, imu, ranges, ANCHORS, _ns(q_t), cfg)
+    fused = smooth_trajectory(est, imu, ranges, ANCHORS, _ns(q_t), cfg, gnss=gnss)
+    naive = smooth_trajectory(
+        est, imu, ranges, ANCHORS, _ns(q_t), replace(cfg, gnss_bias_share=0.0), gnss=gnss
+    )
+    e_uwb, e_fused, e_naive = (_rmse(s.position_m - p_true) for s in (uwb, fused, naive))
+    # The offset goes into the slow-error state; 100 fixes taken as independent pull the flight towards it.
+    assert e_fused < 1.2 * e_uwb and e_naive > 1.5 * e_fused, (e_uwb, e_fused, e_naive)
 
 
 @pytest.mark.slow  # a full ingest of a 20 s flight
