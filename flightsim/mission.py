@@ -20,6 +20,7 @@ from flightsim.planning.planner import PlannerConfig
 from flightsim.planning.revisit import RevisitConfig
 from flightsim.sensors.baro import BaroConfig
 from flightsim.sensors.camera import CameraConfig
+from flightsim.sensors.gnss import GnssConfig
 from flightsim.sensors.imu import ImuConfig
 from flightsim.sensors.uwb import UwbConfig
 from flightsim.vehicle.attitude import AttitudeConfig
@@ -80,6 +81,7 @@ class MissionConfig:
     uwb: UwbConfig = spec(default_factory=UwbConfig)
     estimator: EskfConfig = spec(default_factory=EskfConfig)
     baro: BaroConfig = spec(default_factory=BaroConfig)
+    gnss: GnssConfig = spec(default_factory=GnssConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
     camera: CameraConfig = spec(default_factory=CameraConfig)
     scene: SceneConfig = spec(default_factory=SceneConfig)
@@ -102,6 +104,8 @@ class MissionConfig:
             raise ValueError(
                 "scene.anchors_m (the posts drawn) must equal uwb.anchors_m (the ranging anchors)"
             )
+        if self.gnss.enabled and self.georeference is None:
+            raise ValueError("gnss.enabled needs a [georeference] (the WGS84 position of the site origin)")
         if self.log.camera_rate_hz > self.camera.fps:
             raise ValueError(
                 f"log.camera_rate_hz = {self.log.camera_rate_hz:g} exceeds camera.fps = {self.camera.fps:g}"

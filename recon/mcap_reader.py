@@ -59,6 +59,7 @@ __all__ = [
     "CalibrationMsg",
     "ChannelInfo",
     "ImageMsg",
+    "GnssMsg",
     "ImuMsg",
     "LogIndex",
     "McapLog",

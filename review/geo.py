@@ -23,9 +23,20 @@ from numpy.typing import NDArray
 
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from aerial_common.geodesy import enu_from_site, site_to_wgs84, wgs84_to_site  # noqa: F401 (re-exported)
+from aerial_common.geodesy import enu_from_site, site_to_wgs84, wgs84_to_site
 from aerial_common.logcontract import Georeference
 from aerial_common.run.layout import RunLayout
+
+__all__ = [
+    "GeoreferenceConfig",
+    "enu_from_site",
+    "georeference_from_dict",
+    "georeference_to_dict",
+    "run_georeference",
+    "site_to_wgs84",
+    "site_yaw_to_azimuth_deg",
+    "wgs84_to_site",
+]
 
 F64 = NDArray[np.float64]
 

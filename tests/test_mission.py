@@ -20,7 +20,7 @@ from tests.fixtures.missions import ROOT, TINY_MISSION, write_tiny_mission
 runner = CliRunner()
 
 
-@pytest.mark.parametrize("name", ["tower", "blade", "sample"])
+@pytest.mark.parametrize("name", ["tower", "blade", "blade-gnss", "sample"])
 def test_shipped_configs_load(name):
     cfg = load_mission(ROOT / "configs" / f"{name}.toml")
     assert cfg.planner.camera_aperture_deg == pytest.approx(cfg.camera.vfov_deg)
