@@ -201,29 +201,34 @@ def real(args: argparse.Namespace) -> None:
     folder.mkdir(parents=True)
     for p in files:
         (folder / p.name).symlink_to(p.resolve())
-    cfg = wd / "sfm_only.toml"
-    cfg.write_text(CONFIG + (args.extra_toml or ""))
-    out = wd / "run"
-    cost = _recon(folder, out, cfg)
-    layout = RunLayout(out)
-    got = read_frames_json(layout.frames_json)
-    srcs = json.loads((layout.ingest_frames.parent / "sources.json").read_text())["frames"]
-    d = np.array(
-        [
-            np.linalg.norm(f.world_from_cam_refined[:3, 3] - f.centre_prior_m)
-            for f in got
-            if f.world_from_cam_refined is not None and srcs[f.frame_id]["position_prior"]
-        ]
-    )
-    rep = json.loads(layout.report_json.read_text())
-    reg = sum(f.world_from_cam_refined is not None for f in got)
-    print()
-    print("| set | photos | registered | reproj px | |camera − own GPS| m | wall s | CPU s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|")
-    reproj = rep.get("mean_reprojection_error_px", float("nan"))
-    print(f"| {args.folder.name} | {len(got)} | {reg} | {reproj:.3f} | "
-          f"median {np.median(d):.2f}, p90 {np.percentile(d, 90):.2f} | {cost['wall_s']:.0f} | "
-          f"{cost['cpu_s']:.0f} | {cost['rss_mb']:.0f} |")  # fmt: skip
+    print("| set | mapper | GPS priors | photos | registered | reproj px | |camera − own GPS| m | wall s "
+          "| CPU s | peak RSS MB |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for mapper in args.mappers.split(","):
+        cfg = wd / f"{mapper}.toml"
+        extra = f"\n[ingest.photos]\nuse_gps = {'false' if args.no_gps else 'true'}\n"
+        cfg.write_text(
+            CONFIG.replace("[dense]", f'[sfm]\nmapper = "{mapper}"\n{args.extra_toml}\n[dense]') + extra
+        )
+        out = wd / f"run_{mapper}"
+        cost = _recon(folder, out, cfg)
+        layout = RunLayout(out)
+        got = read_frames_json(layout.frames_json)
+        srcs = json.loads((layout.ingest_frames.parent / "sources.json").read_text())["frames"]
+        d = np.array(
+            [
+                np.linalg.norm(f.world_from_cam_refined[:3, 3] - f.centre_prior_m)
+                for f in got
+                if f.world_from_cam_refined is not None and srcs[f.frame_id]["position_prior"]
+            ]
+        )
+        sfm = json.loads((out / "sfm" / "report.json").read_text())
+        reg = sfm.get("registered", 0)
+        reproj = sfm.get("mean_reprojection_error_px") or float("nan")
+        gps = f"median {np.median(d):.2f}, p90 {np.percentile(d, 90):.2f}" if d.size else "–"
+        print(f"| {args.folder.name} | {mapper} | {'no' if args.no_gps else 'yes'} | {len(got)} | {reg} | "
+              f"{reproj:.3f} | {gps} | {cost['wall_s']:.0f} | {cost['cpu_s']:.0f} | {cost['rss_mb']:.0f} |",
+              flush=True)  # fmt: skip
 
 
 def main() -> None:
@@ -238,7 +243,11 @@ def main() -> None:
     r = sub.add_parser("real")
     r.add_argument("--folder", type=Path, required=True)
     r.add_argument("--limit", type=int, default=0)
-    r.add_argument("--extra-toml", default="")
+    r.add_argument("--extra-toml", default="", help="TOML appended to the run's config")
+    r.add_argument("--mappers", default="incremental", help="comma-separated sfm.mapper values to compare")
+    r.add_argument(
+        "--no-gps", action="store_true", help="ignore the GPS tags (ingest.photos.use_gps = false)"
+    )
     r.add_argument("--workdir", type=Path, default=Path("runs/bench_photo_real"))
     args = ap.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)

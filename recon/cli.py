@@ -119,7 +119,12 @@ PoseTopicOpt = Annotated[
 @app.command()
 @user_errors
 def run(
-    logs: Annotated[list[Path], typer.Argument(help="flight logs (MCAP); several logs go into one model")],
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="flight logs (MCAP, rosbag2 directory, ROS 1 .bag; several go into one model), or a photo folder"
+        ),
+    ],
     out: Annotated[Path, typer.Option("-o", "--out", help="run directory, e.g. runs/tower")],
     from_stage: Annotated[
         Stage | None, typer.Option("--from", help="redo this stage and all after it")
@@ -158,7 +163,7 @@ def run(
 @app.command()
 @user_errors
 def info(
-    log: Annotated[Path, typer.Argument(help="a flight log (MCAP)")],
+    log: Annotated[Path, typer.Argument(help="a flight log (MCAP, rosbag2 directory or ROS 1 .bag)")],
     image_topic: ImageTopicOpt = None,
     pose_topic: PoseTopicOpt = None,
 ) -> None:

@@ -701,3 +701,26 @@ def incremental_map(
     recs = pycolmap.incremental_mapping(Path(db_path), Path(image_dir), scratch_dir, options=po)
     models = [SparseModel(r) for r in recs.values()]
     return sorted(models, key=lambda m: m.num_registered, reverse=True)
+
+
+def global_map(db_path: Path, image_dir: Path, scratch_dir: Path, opts: MapperOptions) -> list[SparseModel]:
+    """pycolmap's global mapper (GLOMAP's method: rotation averaging, then global positioning of cameras
+    and points, then bundle adjustment and re-triangulation). It ignores pose priors: the model is in an
+    arbitrary frame and scale. Returns the models, largest first; `scratch_dir` is emptied first."""
+    scratch_dir = Path(scratch_dir)
+    shutil.rmtree(scratch_dir, ignore_errors=True)
+    scratch_dir.mkdir(parents=True)
+    po = pycolmap.GlobalPipelineOptions()
+    po.min_num_matches = opts.min_num_matches
+    po.min_model_size = opts.min_model_size
+    po.multiple_models = opts.multiple_models
+    po.num_threads = _threads(opts.num_threads)
+    po.random_seed = opts.seed
+    po.mapper.num_threads = _threads(opts.num_threads)
+    po.mapper.random_seed = opts.seed
+    po.mapper.global_positioning.use_gpu = False
+    po.mapper.bundle_adjustment.ceres.use_gpu = False
+    pycolmap.set_random_seed(opts.seed)
+    recs = pycolmap.global_mapping(Path(db_path), Path(image_dir), scratch_dir, options=po)
+    models = [SparseModel(r) for r in recs.values()]
+    return sorted(models, key=lambda m: m.num_registered, reverse=True)

@@ -74,6 +74,7 @@ class PhotoConfig:
         2000.0, lo=1.0, hi=1e6, doc="a fix farther than this from the median of the set is rejected"
     )
     verify_images: bool = spec(True, doc="decode each photo (reduced scale) to skip corrupt ones")
+    use_gps: bool = spec(True, doc="false: ignore the GPS tags (SfM without priors, not georeferenced)")
 
 
 @dataclass
@@ -349,7 +350,10 @@ def ingest_photos(
     for p in files:
         advance(1)
         try:
-            metas.append(read_photo(p, cfg.verify_images))
+            m = read_photo(p, cfg.verify_images)
+            if not cfg.use_gps:
+                m.lat_deg = m.lon_deg = m.alt_m = None
+            metas.append(m)
         except ValueError as exc:
             corrupt.append((p, str(exc)))
     if corrupt:

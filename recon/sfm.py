@@ -106,11 +106,12 @@ class SfmConfig:
     max_image_size_px: int = spec(0, lo=0, hi=20000, doc="downscale for SIFT above this size; 0: full size")
     min_num_inliers: int = spec(15, lo=5, hi=1000, doc="verified inliers for an image pair to count")
     min_model_size: int = spec(5, lo=2, hi=100000)
-    mapper: Literal["incremental", "prior_poses"] = spec(
+    mapper: Literal["incremental", "prior_poses", "global"] = spec(
         "prior_poses",
         doc="incremental: COLMAP's mapper with prior-weighted BA; prior_poses: triangulate from the UWB "
         "poses, then alternate prior-weighted BA and re-triangulation (without priors or without "
-        "intrinsics for every frame, the incremental mapper runs)",
+        "intrinsics for every frame, the incremental mapper runs); global: pycolmap's global mapper "
+        "(GLOMAP), for images without usable priors (with priors its model is aligned to them, then BA)",
     )
     prior_pose_rounds: int = spec(1, lo=1, hi=10, doc="prior_poses: BA + re-triangulation rounds")
     prior_pose_angle_error_deg: float = spec(
@@ -469,7 +470,8 @@ def run_sfm(
             )
             models = [prior_model]
         else:
-            models = colmap.incremental_map(
+            mapper_fn = colmap.global_map if cfg.mapper == "global" else colmap.incremental_map
+            models = mapper_fn(
                 db_path,
                 image_dir,
                 work_dir / ".mapper",
@@ -495,6 +497,13 @@ def run_sfm(
         few_observations = 0
         model = models[0] if models else None
         if model is not None:
+            if cfg.use_prior_position and cfg.mapper == "global":
+                # The global mapper ignores the priors: bring its model onto them before the prior BA.
+                posed = model.world_from_cam()
+                reg = [i for i, n in enumerate(names) if n in posed]
+                model.align_to_locations(
+                    [names[i] for i in reg], centres[reg], cfg.align_max_error_m, seed=cfg.seed
+                )
             if cfg.use_prior_position:
                 georeg = "pose_priors"
                 if cfg.final_prior_ba:

@@ -136,3 +136,15 @@ def test_navsatfix_priors(tmp_path: Path) -> None:
         x = 0.2 * (5 + 10 * i + 0.5) - 0.4  # interpolated between the fixes, relative to the origin
         np.testing.assert_allclose(f.centre_prior_m, [x, 0.0, 0.0], atol=1e-3)
         np.testing.assert_allclose(np.diag(f.position_cov_prior), [0.25, 0.25, 1.0], atol=1e-9)
+
+
+def test_recon_info_on_a_bag(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from recon.cli import app
+
+    bag = convert_log(_mcap(tmp_path), tmp_path / "flight.bag", "ros1")
+    r = CliRunner().invoke(app, ["info", str(bag)])
+    assert r.exit_code == 0, r.output
+    assert "/drone1/camera/image_raw/compressed" in r.output and "sensor_msgs/msg/CompressedImage" in r.output
+    assert "images of drone1" in r.output
