@@ -122,7 +122,7 @@ def run(
     logs: Annotated[
         list[Path],
         typer.Argument(
-            help="flight logs (MCAP, rosbag2 directory, ROS 1 .bag; several go into one model), or a photo folder"
+            help="flight logs (MCAP, rosbag2 directory, ROS 1 .bag: several make one model), or photos"
         ),
     ],
     out: Annotated[Path, typer.Option("-o", "--out", help="run directory, e.g. runs/tower")],
