@@ -162,3 +162,27 @@ def test_empty_folder_and_no_gps_at_all(tmp_path: Path) -> None:
     assert not out.has_priors and any("no photo has a usable GPS fix" in w for w in out.warnings)
     with pytest.raises(InputFileError, match="no such file"):
         ingest([tmp_path / "missing.jpg"], RunLayout(tmp_path / "run3"), IngestConfig())
+
+
+@pytest.mark.slow
+def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
+    """The whole chain on a tiny folder of noise photos: SfM finds nothing, every stage still completes, the
+    run is georeferenced, frames.csv carries the WGS84 and source columns, and a rerun resumes."""
+    folder, enu = _folder(tmp_path, n=6)
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[sfm]\nsift_max_num_features = 500\nnum_threads = 2\n[dense]\nenabled = false\n")
+    out = tmp_path / "run"
+    runner = CliRunner()
+    r = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    layout = RunLayout(out)
+    rep = layout.read_stage_report("ingest")
+    assert rep["input"] == "photos" and rep["has_priors"] and rep["frames"] == 6
+    assert layout.read_stage_report("keyframes")["keyframes"] == 6  # every photo goes to SfM
+    assert layout.read_stage_report("report") is not None
+    rows = list(csv.DictReader(layout.frames_csv.open()))
+    assert [r["source"] for r in rows] == [str(folder / f"DJI_{i:04d}.JPG") for i in range(6)]
+    truth = site_to_wgs84(enu, lc.Georeference(*ORIGIN, 90.0))
+    np.testing.assert_allclose([float(r["lat_deg"]) for r in rows], truth[:, 0], atol=1e-7)
+    r2 = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
+    assert r2.exit_code == 0 and layout.read_stage_report("ingest")["seconds"] == rep["seconds"]
