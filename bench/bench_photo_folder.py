@@ -35,28 +35,19 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from scipy.spatial.transform import Rotation
 
 from aerial_common import logcontract as lc
 from aerial_common.geodesy import enu_from_site, site_to_wgs84, wgs84_to_site
 from recon.frame_geo import georeference
 from recon.frames import read_frames_json
 from recon.layout import RunLayout
-from recon.photos import _ENU_FROM_NED, _GIMBAL_FROM_CAM
+from recon.photos import gimbal_angles
 from tests.photo_fixture import dji_xmp, write_photo
 
 CONFIG = """
 [dense]
 enabled = false
 """
-
-
-def gimbal_angles(world_from_cam_enu: np.ndarray) -> tuple[float, float, float]:
-    """DJI gimbal yaw, pitch, roll (degrees, NED) of an ENU <- OpenCV camera rotation (inverse of
-    recon.photos.world_from_cam_gimbal)."""
-    ned_from_gimbal = _ENU_FROM_NED.T @ world_from_cam_enu @ _GIMBAL_FROM_CAM.T
-    y, p, r = Rotation.from_matrix(ned_from_gimbal).as_euler("ZYX", degrees=True)
-    return float(y), float(p), float(r)
 
 
 def _recon(folder: Path, out: Path, cfg: Path) -> dict[str, float]:
@@ -100,8 +91,9 @@ def simulate(args: argparse.Namespace) -> None:
     sigma = np.array([args.sigma_h, args.sigma_h, args.sigma_v])
     to_enu = enu_from_site(log_geo.heading_deg)
     names: dict[str, str] = {}
-    for f in frames:
-        if f.frame_id not in truth:
+    agents = set(args.agents.split(",")) if args.agents else None
+    for k, f in enumerate(frames):
+        if f.frame_id not in truth or (agents and f.agent not in agents) or k % args.every:
             continue
         T = np.asarray(truth[f.frame_id])
         noisy_enu = to_enu @ T[:3, 3] + rng.normal(0.0, sigma)
@@ -239,6 +231,8 @@ def main() -> None:
     s.add_argument("--sigma-h", type=float, default=1.5)
     s.add_argument("--sigma-v", type=float, default=3.0)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--agents", default="", help="comma-separated agents to take (default: all)")
+    s.add_argument("--every", type=int, default=1, help="take every n-th frame")
     s.add_argument("--workdir", type=Path, default=Path("runs/bench_photo_sim"))
     r = sub.add_parser("real")
     r.add_argument("--folder", type=Path, required=True)

@@ -284,6 +284,14 @@ def world_from_cam_gimbal(yaw_deg: float, pitch_deg: float, roll_deg: float) -> 
     return _ENU_FROM_NED @ ned_from_gimbal @ _GIMBAL_FROM_CAM
 
 
+def gimbal_angles(world_from_cam: F64) -> tuple[float, float, float]:
+    """DJI gimbal yaw, pitch, roll (degrees) of an ENU <- OpenCV camera rotation: the inverse of
+    `world_from_cam_gimbal` (for writing simulated photos)."""
+    ned_from_gimbal = _ENU_FROM_NED.T @ np.asarray(world_from_cam) @ _GIMBAL_FROM_CAM.T
+    y, p, r = Rotation.from_matrix(ned_from_gimbal).as_euler("ZYX", degrees=True)
+    return float(y), float(p), float(r)
+
+
 # --------------------------------------------------------------------------- the stage
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from aerial_common import logcontract as lc
@@ -18,7 +19,7 @@ from recon.cli import app
 from recon.frame_geo import georeference
 from recon.ingest import IngestConfig, ingest
 from recon.layout import RunLayout
-from recon.photos import read_photo, world_from_cam_gimbal
+from recon.photos import gimbal_angles, read_photo, world_from_cam_gimbal
 from tests.photo_fixture import dji_xmp, write_photo
 
 ORIGIN = (47.3769, 8.5417, 480.0)
@@ -82,6 +83,8 @@ def test_gimbal_rotation_convention() -> None:
     np.testing.assert_allclose(north, [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
     west = world_from_cam_gimbal(-90.0, 0.0, 0.0)
     np.testing.assert_allclose(west[:, 2], [-1, 0, 0], atol=1e-12)
+    for R in Rotation.random(5, random_state=2).as_matrix():  # gimbal_angles inverts it
+        np.testing.assert_allclose(world_from_cam_gimbal(*gimbal_angles(R)), R, atol=1e-9)
 
 
 def test_frames_csv_wgs84_and_source(tmp_path: Path) -> None:
