@@ -37,10 +37,12 @@ enabled = false
 """
 
 
-def _run(log: Path, out: Path, cfg: Path) -> dict:
+def _run(log: Path, out: Path, cfg: Path, image_topics: list[str]) -> dict:
     recon = Path(sys.executable).parent / "recon"
     cmd = ["/usr/bin/time", "-f", "TIME %e %U %S %M", str(recon), "run", str(log), "-o", str(out)]
     cmd += ["--config", str(cfg)]
+    for t in image_topics:
+        cmd += ["--image-topic", t]
     p = subprocess.run(cmd, capture_output=True, text=True)
     line = next((ln for ln in p.stderr.splitlines() if ln.startswith("TIME ")), "TIME nan nan nan 0")
     wall, user, sys_s, rss = line.split()[1:]
@@ -86,6 +88,9 @@ def main() -> None:
         default="mcap,ROS 1 .bag,mcap (again),rosbag2 .db3,rosbag2 .mcap",
         help="the containers that go through SfM, in this order (the first is the baseline)",
     )
+    ap.add_argument(
+        "--image-topics", default="", help="comma-separated image topics for the SfM runs (a subset)"
+    )
     args = ap.parse_args()
     wd = args.workdir
     wd.mkdir(parents=True, exist_ok=True)
@@ -112,7 +117,14 @@ def main() -> None:
     base = None
     for label in args.sfm.split(","):
         path = inputs[label]
-        r = _run(path, wd / ("run_" + label.replace(" ", "_").replace(".", "").strip("()")), cfg)
+        topics = [t for t in args.image_topics.split(",") if t]
+        name = "run_" + label.replace(" ", "_").replace(".", "").strip("()")
+        r = _run(
+            path,
+            wd / (name + ("_" + "_".join(t.strip("/").split("/")[0] for t in topics) if topics else "")),
+            cfg,
+            topics,
+        )
         base = base or r
         n, med, mx = _diff(base, r) if r is not base else (r["registered"], 0.0, 0.0)
         print(
