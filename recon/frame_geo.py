@@ -65,12 +65,7 @@ def columns(layout: RunLayout, frames: Sequence[FrameRecord]) -> dict[str, dict[
     out: dict[str, dict[str, str]] = {}
     for f in frames:
         s = sources.get(f.frame_id, {})
-        out[f.frame_id] = {
-            "source": str(s.get("source", "")),
-            "lat_deg": "",
-            "lon_deg": "",
-            "ellipsoid_height_m": "",
-        }
+        out[f.frame_id] = {**dict.fromkeys(COLUMNS, ""), "source": str(s.get("source", ""))}
     if geo is not None:
         posed = [
             f
