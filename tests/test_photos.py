@@ -17,6 +17,7 @@ from aerial_common.errors import InputFileError
 from aerial_common.geodesy import site_to_wgs84
 from recon.cli import app
 from recon.frame_geo import georeference
+from recon.frames import read_frames_csv
 from recon.ingest import IngestConfig, ingest
 from recon.layout import RunLayout
 from recon.photos import gimbal_angles, read_photo, world_from_cam_gimbal
@@ -109,6 +110,8 @@ def test_frames_csv_wgs84_and_source(tmp_path: Path) -> None:
         assert got[2] == pytest.approx(truth[i, 2], abs=2e-3)
     last = rows[out.frames[3].frame_id]  # no GPS, not registered: no position
     assert last["lat_deg"] == "" and last["source"].endswith("DJI_9999.JPG")
+    back = read_frames_csv(layout.frames_csv)  # the extra columns do not disturb reading the table
+    assert [f.frame_id for f in back] == [f.frame_id for f in out.frames]
 
 
 def test_bad_photos(tmp_path: Path) -> None:
