@@ -787,6 +787,8 @@ class LogDescription:
 
 
 def describe_log(path: Path, cfg: IngestConfig) -> LogDescription:
+    if photos.is_photo_input([path]):
+        raise InputFileError(f"{path}: a photo folder, not a log: `recon run {path} -o RUN` reads it")
     index = logs.read_index(path)
     try:
         sources = plan_sources(index, cfg)

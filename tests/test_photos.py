@@ -164,6 +164,8 @@ def test_empty_folder_and_no_gps_at_all(tmp_path: Path) -> None:
     rng = np.random.default_rng(4)
     for i in range(3):
         write_photo(plain / f"{i}.jpg", _rgb(rng), lat_lon_alt=None)
+    r = CliRunner().invoke(app, ["info", str(plain)])
+    assert r.exit_code == 2 and f"error: {plain}: a photo folder, not a log" in r.stderr
     out = ingest([plain], RunLayout(tmp_path / "run2"), IngestConfig())
     assert not out.has_priors and any("no photo has a usable GPS fix" in w for w in out.warnings)
     with pytest.raises(InputFileError, match="no such file"):
