@@ -74,6 +74,7 @@ class PhotoConfig:
         2000.0, lo=1.0, hi=1e6, doc="a fix farther than this from the median of the set is rejected"
     )
     verify_images: bool = spec(True, doc="decode each photo (reduced scale) to skip corrupt ones")
+    use_gps: bool = spec(True, doc="false: ignore the GPS tags (SfM without priors, not georeferenced)")
 
 
 @dataclass
@@ -283,6 +284,14 @@ def world_from_cam_gimbal(yaw_deg: float, pitch_deg: float, roll_deg: float) -> 
     return _ENU_FROM_NED @ ned_from_gimbal @ _GIMBAL_FROM_CAM
 
 
+def gimbal_angles(world_from_cam: F64) -> tuple[float, float, float]:
+    """DJI gimbal yaw, pitch, roll (degrees) of an ENU <- OpenCV camera rotation: the inverse of
+    `world_from_cam_gimbal` (for writing simulated photos)."""
+    ned_from_gimbal = _ENU_FROM_NED.T @ np.asarray(world_from_cam) @ _GIMBAL_FROM_CAM.T
+    y, p, r = Rotation.from_matrix(ned_from_gimbal).as_euler("ZYX", degrees=True)
+    return float(y), float(p), float(r)
+
+
 # --------------------------------------------------------------------------- the stage
 
 
@@ -349,7 +358,10 @@ def ingest_photos(
     for p in files:
         advance(1)
         try:
-            metas.append(read_photo(p, cfg.verify_images))
+            m = read_photo(p, cfg.verify_images)
+            if not cfg.use_gps:
+                m.lat_deg = m.lon_deg = m.alt_m = None
+            metas.append(m)
         except ValueError as exc:
             corrupt.append((p, str(exc)))
     if corrupt:

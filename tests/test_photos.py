@@ -9,16 +9,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from aerial_common import logcontract as lc
 from aerial_common.errors import InputFileError
 from aerial_common.geodesy import site_to_wgs84
 from aerial_common.run.frame_geo import georeference
+from aerial_common.run.frames import read_frames_csv
 from aerial_common.run.layout import RunLayout
 from recon.cli import app
 from recon.ingest import IngestConfig, ingest
-from recon.photos import read_photo, world_from_cam_gimbal
+from recon.photos import gimbal_angles, read_photo, world_from_cam_gimbal
 from tests.photo_fixture import dji_xmp, write_photo
 
 ORIGIN = (47.3769, 8.5417, 480.0)
@@ -82,6 +84,8 @@ def test_gimbal_rotation_convention() -> None:
     np.testing.assert_allclose(north, [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
     west = world_from_cam_gimbal(-90.0, 0.0, 0.0)
     np.testing.assert_allclose(west[:, 2], [-1, 0, 0], atol=1e-12)
+    for R in Rotation.random(5, random_state=2).as_matrix():  # gimbal_angles inverts it
+        np.testing.assert_allclose(world_from_cam_gimbal(*gimbal_angles(R)), R, atol=1e-9)
 
 
 def test_frames_csv_wgs84_and_source(tmp_path: Path) -> None:
@@ -106,6 +110,8 @@ def test_frames_csv_wgs84_and_source(tmp_path: Path) -> None:
         assert got[2] == pytest.approx(truth[i, 2], abs=2e-3)
     last = rows[out.frames[3].frame_id]  # no GPS, not registered: no position
     assert last["lat_deg"] == "" and last["source"].endswith("DJI_9999.JPG")
+    back = read_frames_csv(layout.frames_csv)  # the extra columns do not disturb reading the table
+    assert [f.frame_id for f in back] == [f.frame_id for f in out.frames]
 
 
 def test_bad_photos(tmp_path: Path) -> None:
@@ -158,7 +164,33 @@ def test_empty_folder_and_no_gps_at_all(tmp_path: Path) -> None:
     rng = np.random.default_rng(4)
     for i in range(3):
         write_photo(plain / f"{i}.jpg", _rgb(rng), lat_lon_alt=None)
+    r = CliRunner().invoke(app, ["info", str(plain)])
+    assert r.exit_code == 2 and f"error: {plain}: a photo folder, not a log" in r.stderr
     out = ingest([plain], RunLayout(tmp_path / "run2"), IngestConfig())
     assert not out.has_priors and any("no photo has a usable GPS fix" in w for w in out.warnings)
     with pytest.raises(InputFileError, match="no such file"):
         ingest([tmp_path / "missing.jpg"], RunLayout(tmp_path / "run3"), IngestConfig())
+
+
+@pytest.mark.slow
+def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
+    """The whole chain on a tiny folder of noise photos: SfM finds nothing, every stage still completes, the
+    run is georeferenced, frames.csv carries the WGS84 and source columns, and a rerun resumes."""
+    folder, enu = _folder(tmp_path, n=6)
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text("[sfm]\nsift_max_num_features = 500\nnum_threads = 2\n[dense]\nenabled = false\n")
+    out = tmp_path / "run"
+    runner = CliRunner()
+    r = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    layout = RunLayout(out)
+    rep = layout.read_stage_report("ingest")
+    assert rep["input"] == "photos" and rep["has_priors"] and rep["frames"] == 6
+    assert layout.read_stage_report("keyframes")["keyframes"] == 6  # every photo goes to SfM
+    assert layout.read_stage_report("report") is not None
+    rows = list(csv.DictReader(layout.frames_csv.open()))
+    assert [r["source"] for r in rows] == [str(folder / f"DJI_{i:04d}.JPG") for i in range(6)]
+    truth = site_to_wgs84(enu, lc.Georeference(*ORIGIN, 90.0))
+    np.testing.assert_allclose([float(r["lat_deg"]) for r in rows], truth[:, 0], atol=1e-7)
+    r2 = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
+    assert r2.exit_code == 0 and layout.read_stage_report("ingest")["seconds"] == rep["seconds"]
