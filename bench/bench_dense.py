@@ -27,7 +27,7 @@ photometric + geometric task), the peak memory and the products, with new / base
 of both products.
 
 Run: nice .venv/bin/python bench/bench_dense.py [RUN_DIR] [--json out.json] [--skip-dense]
-     [--skip-ceiling] [--decompose] [--fresh] [--baseline TREE [--views N] [--skip-eval]]
+     [--skip-ceiling] [--decompose] [--fresh] [--baseline TREE [--views N] [--every K] [--skip-eval]]
 The script lowers its own priority (nice 10). Timings on the shared 2-core machines vary up to 2x between
 runs: read the dense / ceiling (or new / base) ratios, measured in the same run, and say "loaded".
 """
@@ -132,9 +132,30 @@ def prepare_run(run_dir: Path | None, fresh: bool) -> RunLayout:
     return layout
 
 
+# --every K: only every K-th registered frame of each agent (in time) stays registered, as if the camera
+# had triggered K times less often (set once by main, read by every frame selection below).
+_EVERY = [1]
+
+
+def thinned(frames: list[Any], every: int) -> list[Any]:
+    """The frames with every `every`-th registered frame of each agent (by time) left registered."""
+    if every <= 1:
+        return frames
+    rank: dict[Any, int] = {}
+    for agent in {f.agent for f in frames}:
+        mine = [f for f in frames if f.agent == agent and f.status == "registered"]
+        reg = sorted(mine, key=lambda f: f.t_s)
+        rank.update({f.frame_id: k for k, f in enumerate(reg)})
+    return [
+        f if f.status != "registered" or rank[f.frame_id] % every == 0 else f.replace(status="unregistered")
+        for f in frames
+    ]
+
+
 def lowest_views(frames: list[Any], n: int | None) -> tuple[list[Any], float | None]:
-    """The frames with only the `n` registered views of lowest camera height left registered (None: all),
-    and that height limit (m, site z)."""
+    """The frames (thinned by --every) with only the `n` registered views of lowest camera height left
+    registered (None: all), and that height limit (m, site z)."""
+    frames = thinned(frames, _EVERY[0])
     reg = sorted((f for f in frames if f.status == "registered"), key=lambda f: float(f.world_from_cam[2, 3]))
     if n is None or n >= len(reg):
         return frames, None
@@ -195,6 +216,7 @@ def run_stage_in_tree(tree: Path, run: RunLayout, num_views: int | None, out_jso
     cmd = [sys.executable, str(Path(__file__).resolve()), str(run.root), "--child-json", str(out_json)]
     if num_views is not None:
         cmd += ["--views", str(num_views)]
+    cmd += ["--every", str(_EVERY[0])]
     subprocess.run(cmd, env=env, check=True)
     return json.loads(out_json.read_text(encoding="utf-8"))
 
@@ -605,10 +627,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fresh", action="store_true", help="recopy the sample run (default run dir only)")
     ap.add_argument("--baseline", type=Path, help="source tree to compare the dense stage against")
     ap.add_argument("--views", type=int, help="only the N registered views of lowest camera height")
+    ap.add_argument(
+        "--every", type=int, default=1, help="every K-th registered frame of each agent only (sparser flight)"
+    )
     ap.add_argument("--skip-eval", action="store_true", help="with --baseline: timings only, no scores")
     ap.add_argument("--tasks", type=int, default=20, help="with --baseline: views for the interleaved A/B")
     ap.add_argument("--child-json", type=Path, help=argparse.SUPPRESS)  # one stage run, for --baseline
     args = ap.parse_args(argv)
+    _EVERY[0] = max(args.every, 1)
     if args.child_json:
         layout = RunLayout(args.run_dir)
         stage = run_dense_stage(layout, args.views)
