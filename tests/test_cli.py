@@ -73,3 +73,11 @@ def test_export_html_escapes_what_inspectors_typed(run: RunLayout) -> None:
     assert r.exit_code == 0, r.output
     html = (run.exports_dir / "report.html").read_text()
     assert "<script>" not in html.lower() and "&lt;" in html
+
+
+def test_the_export_command_offers_every_format_the_exporter_has() -> None:
+    from review.cli import ExportFormat
+    from review.formats import FORMATS, REVISIT
+    from review.panels import FORMAT_LABELS
+
+    assert [f.value for f in ExportFormat] == [*FORMATS, REVISIT] == list(FORMAT_LABELS)
