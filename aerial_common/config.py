@@ -142,7 +142,7 @@ def _convert(value: Any, tp: Any, meta: Any, source: str, where: str) -> Any:
                 f"{source}: '{where}' = {value!r} is not one of: {', '.join(repr(a) for a in args)}"
             )
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return _build(value, tp, source, where)
     if origin is tuple:
         if not isinstance(value, list | tuple):

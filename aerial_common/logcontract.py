@@ -345,7 +345,7 @@ class SiteInfo:
     @staticmethod
     def from_metadata(md: Mapping[str, str]) -> SiteInfo:
         try:
-            anchors = {int(k): tuple(float(c) for c in v) for k, v in json.loads(md["anchors_m"]).items()}
+            anchors = {int(k): _xyz(v) for k, v in json.loads(md["anchors_m"]).items()}
             geo = json.loads(md["georeference"]) if md.get("georeference") else None
             return SiteInfo(
                 anchors_m=anchors,
@@ -359,6 +359,12 @@ class SiteInfo:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"metadata record '{METADATA_SITE}' is malformed: {exc}") from None
+
+
+def _xyz(v: Any) -> tuple[float, float, float]:
+    """Three coordinates from a JSON array (ValueError for another length)."""
+    x, y, z = (float(c) for c in v)
+    return x, y, z
 
 
 _SITE_KEYS = (

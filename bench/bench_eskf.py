@@ -26,19 +26,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from flightsim.estimation.eskf import (  # noqa: E402
-    _XBA,
-    _XBG,
-    _XP,
-    _XR,
-    _XV,
-    BA_,
-    TH_,
-    V_,
-    Eskf,
-    EskfConfig,
-    discretise_van_loan,
-)  # fmt: skip
+from flightsim.estimation.config import EskfConfig  # noqa: E402
+from flightsim.estimation.discretise import discretise_van_loan  # noqa: E402
+from flightsim.estimation.eskf import Eskf  # noqa: E402
+from flightsim.estimation.state import BA_, TH_, V_, X_BA, X_BG, X_P, X_R, X_V  # noqa: E402
 from flightsim.interfaces import BodyState, RangeMeasurement  # noqa: E402
 from flightsim.sensors.imu import Imu, ImuConfig  # noqa: E402
 from flightsim.sensors.uwb import UwbConfig, UwbRanging  # noqa: E402
@@ -51,22 +42,23 @@ class NaiveEskf(Eskf):
     """The same filter written the textbook way: fresh dense F, expm discretisation, scipy rotations."""
 
     def _step(self, src: int, dst: int) -> None:
-        size = self._size
+        buf = self._buf
+        size = buf.size
         s, d = src % size, dst % size
-        dt = float(self._t[d] - self._t[s])
-        x = self._x[s]
-        r = x[_XR].reshape(3, 3)
-        w = 0.5 * (self._gyro[s] + self._gyro[d]) - x[_XBG]
-        a0 = self._acc[s] - x[_XBA]
-        a1 = self._acc[d] - x[_XBA]
+        dt = float(buf.t[d] - buf.t[s])
+        x = buf.x[s]
+        r = x[X_R].reshape(3, 3)
+        w = 0.5 * (buf.gyro[s] + buf.gyro[d]) - x[X_BG]
+        a0 = buf.acc[s] - x[X_BA]
+        a1 = buf.acc[d] - x[X_BA]
         r1 = r @ Rotation.from_rotvec(w * dt).as_matrix()
         aw0 = r @ a0 + self._g
         aw1 = r1 @ a1 + self._g
         xn = x.copy()
-        xn[_XV] = x[_XV] + 0.5 * dt * (aw0 + aw1)
-        xn[_XP] = x[_XP] + dt * x[_XV] + dt * dt / 6.0 * (2.0 * aw0 + aw1)
-        xn[_XR] = r1.ravel()
-        self._x[d] = xn
+        xn[X_V] = x[X_V] + 0.5 * dt * (aw0 + aw1)
+        xn[X_P] = x[X_P] + dt * x[X_V] + dt * dt / 6.0 * (2.0 * aw0 + aw1)
+        xn[X_R] = r1.ravel()
+        buf.x[d] = xn
         n = self._ne
         f = np.zeros((n, n))
         f[0:3, 3:6] = np.eye(3)
@@ -75,8 +67,8 @@ class NaiveEskf(Eskf):
         f[TH_, TH_] = -_skew(w)
         f[6:9, 9:12] = -np.eye(3)
         phi, qd = discretise_van_loan(f, self._q, dt)
-        self._phi[d] = phi
-        self._p[d] = phi @ self._p[s] @ phi.T + qd
+        buf.phi[d] = phi
+        buf.p[d] = phi @ buf.p[s] @ phi.T + qd
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from aerial_common.config import load_config, spec
-from flightsim.estimation.eskf import EskfConfig
+from flightsim.estimation.config import EskfConfig
 from flightsim.log.writer import LogRates
 from flightsim.planning.coverage import CoverageConfig
 from flightsim.planning.planner import PlannerConfig

@@ -20,7 +20,8 @@ from numpy.typing import NDArray
 
 from aerial_common.errors import UserError
 from aerial_common.frames import rot_z, yaw_of
-from flightsim.estimation.eskf import Eskf, with_imu_noise
+from flightsim.estimation.config import with_imu_noise
+from flightsim.estimation.eskf import Eskf
 from flightsim.interfaces import AttitudeCommand, BodyState, LogSink, NavEstimate, NullSink, WindField
 from flightsim.mission import MissionConfig
 from flightsim.planning.planner import AgentPlan, MissionPlan, plan_mission

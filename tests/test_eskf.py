@@ -13,18 +13,10 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from aerial_common.frames import yaw_of
-from flightsim.estimation.eskf import (
-    BA_,
-    BG_,
-    TH_,
-    V_,
-    Eskf,
-    EskfConfig,
-    NotInitialisedError,
-    discretise_series,
-    discretise_van_loan,
-    exp_so3,
-)
+from flightsim.estimation.config import EskfConfig, NotInitialisedError
+from flightsim.estimation.discretise import discretise_series, discretise_van_loan, exp_so3
+from flightsim.estimation.eskf import Eskf
+from flightsim.estimation.state import BA_, BG_, TH_, V_
 from flightsim.interfaces import BodyState, ImuSample, RangeMeasurement
 from flightsim.sensors.imu import Imu, ImuConfig
 from flightsim.sensors.uwb import UwbConfig, UwbRanging
@@ -363,7 +355,7 @@ def test_take_off_from_the_ground_with_nlos() -> None:
     assert np.linalg.norm(r.err_m[0]) < 0.2
     on_ground = r.t < 3.0
     assert np.abs(r.err_m[on_ground, 2]).max() < 0.1  # held by the zero-velocity updates
-    assert r.est.stats.zero_velocity_updates >= 10 and not r.est._on_ground
+    assert r.est.stats.zero_velocity_updates >= 10 and not r.est._rest.on_ground
     assert np.abs(r.err_m[:, 2]).max() < 0.6  # the weak vertical while climbing out of the plane
     assert r.rmse(after_s=12.0) <= 0.10
 
@@ -374,7 +366,7 @@ def test_zero_velocity_updates_hold_the_height_while_waiting_on_the_ground() -> 
     held = fly(16, duration_s=15.0, helix=helix, eskf_cfg=cfg)
     no_zupt = replace(cfg, zero_velocity_before_take_off=False, zero_velocity_after_landing=False)
     drift = fly(16, duration_s=15.0, helix=helix, eskf_cfg=no_zupt)
-    assert held.est._on_ground and held.est.stats.zero_velocity_updates > 100
+    assert held.est._rest.on_ground and held.est.stats.zero_velocity_updates > 100
     assert np.abs(held.err_m[:, 2]).max() < 0.05
     assert np.abs(drift.err_m[:, 2]).max() > 0.2  # vertical is unobservable from ranges in the plane
 
@@ -461,7 +453,9 @@ def test_gate_lockout_recovers() -> None:
     for st in states:
         est.propagate(imu.measure(st))
         if abs(st.t - 10.0) < 1e-9:
-            est._x[est._head % est._size, 0:3] += np.array([1.0, -1.0, 0.5])  # white-box: the kidnap
+            est._buf.x[est._buf.head % est._buf.size, 0:3] += np.array(
+                [1.0, -1.0, 0.5]
+            )  # white-box: the kidnap
         for m in uwb.measure(st.t, st.position_m):
             est.update_range(m)
         if est.is_initialised:
@@ -508,7 +502,7 @@ def test_duplicate_imu_sample_is_ignored() -> None:
 
 
 def test_config_helper_copies_imu_noise() -> None:
-    from flightsim.estimation.eskf import with_imu_noise
+    from flightsim.estimation.config import with_imu_noise
 
     imu = replace(ImuConfig(), accel_noise_density=0.01, rate_hz=200.0)
     cfg = with_imu_noise(EskfConfig(), imu)
