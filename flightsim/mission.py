@@ -15,9 +15,8 @@ from typing import Any
 from aerial_common.config import load_config, spec
 from flightsim.estimation.config import EskfConfig
 from flightsim.log.writer import LogRates
+from flightsim.planning.config import PlannerConfig, RevisitConfig
 from flightsim.planning.coverage import CoverageConfig
-from flightsim.planning.planner import PlannerConfig
-from flightsim.planning.revisit import RevisitConfig
 from flightsim.sensors.baro import BaroConfig
 from flightsim.sensors.camera import CameraConfig
 from flightsim.sensors.imu import ImuConfig

@@ -36,30 +36,23 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from aerial_common.frames import RigidTransform, Rotation, rot_z
 from aerial_common.solids import inside_parts
-from flightsim.planning.planner import (
-    AgentPlan,
-    MissionPlan,
-    PlannerConfig,
-    _Clearance,
-    _Knots,
-    _line,
-    _trajectories,
-    slice_spacing_m,
-)
+from flightsim.planning.config import PlannerConfig, RevisitConfig
+from flightsim.planning.plan import AgentPlan, MissionPlan
+from flightsim.planning.routes import Knots, line, trajectories
+from flightsim.planning.slicing import Clearance, slice_spacing_m
 from flightsim.sensors.camera import Camera
 from flightsim.sensors.uwb import UwbRanging
 from flightsim.world.structure import Structure
 
-if TYPE_CHECKING:  # flightsim.mission composes RevisitConfig into the mission schema
+if TYPE_CHECKING:
     from flightsim.mission import MissionConfig
 
 F64 = NDArray[np.float64]
@@ -70,7 +63,6 @@ REVISIT_VERSION = 1
 __all__ = [
     "REVISIT_FORMAT",
     "REVISIT_VERSION",
-    "RevisitConfig",
     "RevisitError",
     "RevisitHold",
     "RevisitPlan",
@@ -82,20 +74,6 @@ __all__ = [
 
 class RevisitError(InputFileError):
     """The revisit waypoint file is malformed, or a waypoint cannot be flown safely."""
-
-
-@dataclass(frozen=True)
-class RevisitConfig:
-    """How a revisit is flown and checked (the route's speeds and smoothing are the planner's)."""
-
-    min_height_m: float = spec(1.5, lo=0.0, hi=500.0, doc="lowest allowed waypoint (site z)")
-    min_clearance_m: float = spec(2.0, lo=0.1, hi=100.0, doc="closest a waypoint may be to the structure")
-    transit_clearance_m: float | None = spec(
-        None, lo=0.1, hi=100.0, doc="routes keep this from the structure; None: planner's ratio·Ω"
-    )
-    max_detour_radius_m: float = spec(60.0, lo=1.0, hi=1000.0, doc="widest arc about the tower axis")
-    max_hold_s: float = spec(600.0, lo=0.1, hi=3600.0, doc="longest hold accepted from the file")
-    frames: Literal["holds", "all"] = spec("holds", doc="log frames only during the holds, or all flight")
 
 
 @dataclass(frozen=True)
@@ -219,7 +197,7 @@ class _Router:
     """Collision-free routes between points (see the module docstring)."""
 
     def __init__(self, structure: Structure, clearance_m: float, max_radius_m: float) -> None:
-        self.clr = _Clearance(structure)
+        self.clr = Clearance(structure)
         self._axis = structure.axis_xy_m
         self._need = clearance_m
         self._max_r = max_radius_m
@@ -238,7 +216,7 @@ class _Router:
         """Points from a (excluded) to b (included), or None when no clear route was found."""
         need = self._need_between(a, b)
         if self.clear(np.vstack([a, b]), need):
-            return _line(a, b, 1.0)
+            return line(a, b, 1.0)
         ra, rb = (float(np.linalg.norm(p[:2] - self._axis)) for p in (a, b))
         tha, thb = (math.atan2(p[1] - self._axis[1], p[0] - self._axis[0]) for p in (a, b))
         dth = math.remainder(thb - tha, 2.0 * math.pi)
@@ -259,10 +237,10 @@ class _Router:
         th = tha + sweep * np.linspace(0.0, 1.0, n + 1)
         z = np.linspace(a[2], b[2], n + 1)
         arc = np.column_stack([self._axis[0] + radius * np.cos(th), self._axis[1] + radius * np.sin(th), z])
-        out = [_line(a, arc[0], 1.0)] if np.linalg.norm(arc[0] - a) > 1e-6 else []
+        out = [line(a, arc[0], 1.0)] if np.linalg.norm(arc[0] - a) > 1e-6 else []
         out.append(arc[1:])
         if np.linalg.norm(arc[-1] - b) > 1e-6:
-            out.append(_line(arc[-1], b, 1.0))
+            out.append(line(arc[-1], b, 1.0))
         return np.vstack(out)
 
 
@@ -296,7 +274,7 @@ def plan_revisit(
     pad = 0.0
     for _ in range(5):  # the holds are lengthened by the smoothing's settling, which depends on the knots
         kn = _knots(home3, waypoints, pad, router, pcfg, fail)
-        agent = _trajectories({0: kn}, {0: _describe(waypoints)}, [home], router.clr, pcfg)[0]
+        agent = trajectories({0: kn}, {0: _describe(waypoints)}, [home], router.clr, pcfg)[0]
         if abs(agent.reference.pad_s - pad) < 1e-9:
             break
         pad = agent.reference.pad_s
@@ -375,8 +353,8 @@ def _knots(
     router: _Router,
     pcfg: PlannerConfig,
     fail: Any,
-) -> _Knots:
-    kn = _Knots()
+) -> Knots:
+    kn = Knots()
     clr = router.clr
     kn.start(home3, float(clr.bearing(home3[None])[0]), "takeoff")
     first = np.asarray(waypoints[0].position_m)
