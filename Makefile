@@ -1,12 +1,13 @@
 # The two commands a new user needs (see README):
-#   make sample   set everything up, then run the main job on the shipped sample
-#   make test     set everything up, then run lint and the test suite
+#   make sample     set everything up, then run the main job on the shipped sample
+#   make test       set everything up, then run lint and the whole test suite (what CI runs)
+#   make test-fast  the same without the tests marked slow (the long end-to-end flights and runs)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: sample test setup lint clean browser
+.PHONY: sample test test-fast setup lint clean browser
 
 setup: $(STAMP)
 
@@ -34,9 +35,12 @@ $(STAMP): pyproject.toml
 sample: $(STAMP)
 	$(BIN)/recon run sample_data/tower-sample.mcap -o runs/sample
 
+# ruff everywhere; the type checker (basedpyright: pyright with its runtime as a wheel) on what is clean
+# so far ([tool.basedpyright] include in pyproject.toml).
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/basedpyright --pythonpath $(BIN)/python
 
 # The browser tests drive Debian's chromium with Playwright (playwright cannot download a browser offline).
 CHROMIUM ?= /usr/bin/chromium
@@ -55,6 +59,9 @@ browser:
 
 test: lint browser
 	AERIAL_CHROMIUM=$(CHROMIUM) $(BIN)/pytest
+
+test-fast: lint browser
+	AERIAL_CHROMIUM=$(CHROMIUM) $(BIN)/pytest -m "not slow"
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

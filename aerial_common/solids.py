@@ -21,10 +21,10 @@ def inside_parts(scene: Any, point_m: ArrayLike) -> bool:
     import open3d as o3d  # heavy; only callers that already built a scene get here
 
     p = np.asarray(point_m, dtype=np.float32).reshape(1, 3)
-    if bool(scene.compute_occupancy(o3d.core.Tensor(p), nsamples=5).numpy()[0]):
+    if bool(scene.compute_occupancy(o3d.core.Tensor.from_numpy(p), nsamples=5).numpy()[0]):
         return True
     rays = np.hstack([np.repeat(p, len(_DIRECTIONS), axis=0), _DIRECTIONS])
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    ans = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
     hit = np.isfinite(ans["t_hit"].numpy())
     facing = np.einsum("ij,ij->i", ans["primitive_normals"].numpy(), _DIRECTIONS) > 0.0
     return bool(np.any(hit & facing))
