@@ -25,7 +25,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-LOG_CONTRACT_VERSION = "1"
+LOG_CONTRACT_VERSION = "2"
+# Versions a reader accepts. 2 adds the structure truth attachment (part ids and texture classes); a
+# version-1 log is read the same, without it.
+LOG_CONTRACT_VERSIONS_READ = ("1", "2")
 
 # --- frames ---------------------------------------------------------------------------------------------
 SITE_FRAME = "site"
@@ -206,6 +209,7 @@ METADATA_GROUND_TRUTH = "ground_truth"  # present only in simulated logs: {"grou
 ATTACHMENT_STRUCTURE_PLY = "structure.ply"
 MEDIA_TYPE_PLY = "application/x-ply"
 ATTACHMENT_DEFECTS_TRUTH = "ground_truth_defects.json"
+ATTACHMENT_STRUCTURE_TRUTH = "structure_truth.json"  # simulated logs from contract 2: StructureTruth
 MEDIA_TYPE_JSON = "application/json"
 
 CAMERA_FORMAT_JPEG = "jpeg"
@@ -370,6 +374,69 @@ def _xyz(v: Any) -> tuple[float, float, float]:
 _SITE_KEYS = (
     "anchors_m", "anchor_names", "frame", "mission", "seed", "start_time_utc", "simulator", "georeference",
 )  # fmt: skip
+
+
+# --- ground truth of the structure ------------------------------------------------------------------------
+TEXTURE_CLASSES = ("textured", "mixed", "white")
+
+
+@dataclass(frozen=True)
+class TextureBand:
+    """Surface up to `z_top_m` (site z, m; None: no top) and above the band below has texture `texture`
+    (one of TEXTURE_CLASSES). The structure's foundation part is "textured" whatever its height."""
+
+    texture: str
+    z_top_m: float | None
+
+
+@dataclass(frozen=True)
+class StructureTruth:
+    """What the simulator knows of its structure: the part id of each face of the structure.ply
+    attachment (in face order), the part names, and the texture classes of the surface by height, bottom
+    up (the last band has no top)."""
+
+    face_part: tuple[int, ...]
+    part_names: Mapping[int, str]
+    texture_bands: tuple[TextureBand, ...]
+
+    def to_json(self) -> bytes:
+        doc = {
+            "face_part": list(self.face_part),
+            "part_names": {str(k): v for k, v in sorted(self.part_names.items())},
+            "texture_bands": [{"texture": b.texture, "z_top_m": b.z_top_m} for b in self.texture_bands],
+        }
+        return json.dumps(doc, separators=(",", ":")).encode()
+
+    @staticmethod
+    def from_json(data: bytes) -> StructureTruth:
+        """ValueError (one line) for a malformed document."""
+        try:
+            doc = json.loads(data)
+            truth = StructureTruth(
+                face_part=tuple(int(p) for p in doc["face_part"]),
+                part_names={int(k): str(v) for k, v in doc["part_names"].items()},
+                texture_bands=tuple(
+                    TextureBand(str(b["texture"]), None if b["z_top_m"] is None else float(b["z_top_m"]))
+                    for b in doc["texture_bands"]
+                ),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(f"{ATTACHMENT_STRUCTURE_TRUTH} is malformed: {exc!r}") from None
+        bands = truth.texture_bands
+        if not bands or any(b.texture not in TEXTURE_CLASSES for b in bands):
+            raise ValueError(f"{ATTACHMENT_STRUCTURE_TRUTH}: texture bands must be among {TEXTURE_CLASSES}")
+        if bands[-1].z_top_m is not None or any(b.z_top_m is None for b in bands[:-1]):
+            raise ValueError(f"{ATTACHMENT_STRUCTURE_TRUTH}: only the last texture band is open above")
+        return truth
+
+
+def texture_class_at(bands: tuple[TextureBand, ...], z_top_m: float | None) -> str:
+    """Texture class of a height band whose top is `z_top_m` (None: open above): the class of the lowest
+    texture band that reaches the band's top."""
+    for b in bands:
+        if b.z_top_m is None or (z_top_m is not None and z_top_m <= b.z_top_m + 1e-9):
+            return b.texture
+    return bands[-1].texture
 
 
 # --- ground-truth defects --------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from aerial_common.frames import RigidTransform, Rotation
-from aerial_common.logcontract import Georeference, SiteInfo
+from aerial_common.logcontract import Georeference, SiteInfo, StructureTruth
 from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.log.writer import McapLogWriter
 from flightsim.mission import MissionConfig
@@ -22,9 +22,10 @@ from flightsim.planning.planner import MissionPlan, plan_mission
 from flightsim.planning.revisit import RevisitPlan, load_revisit, plan_revisit
 from flightsim.sensors.camera import Camera
 from flightsim.simulate import AgentRun, FrameGate, SimulationResult, simulate
+from flightsim.world.appearance import texture_bands
 from flightsim.world.defects import Defect, inject_defects
 from flightsim.world.scene import Scene, build_scene
-from flightsim.world.structure import Structure, build_turbine
+from flightsim.world.structure import PART_NAMES, Structure, build_turbine
 
 SIMULATOR = "flightsim 0.1"
 
@@ -231,6 +232,7 @@ def _fly_logged(
             writer.camera_extrinsic(a.name, camera.body_from_cam)
             writer.planned_path(a.name, 0.0, a.waypoints_m, a.yaw_rad)
         writer.structure_model(structure.mesh)
+        writer.structure_truth(structure_truth(structure, cfg.scene.preset))
         if cfg.log.ground_truth:
             writer.defects_truth([d.to_dict() for d in defects])
         result = simulate(
@@ -244,3 +246,13 @@ def _fly_logged(
             frame_gate=frame_gate,
         )
     return result, writer, frames, shots
+
+
+def structure_truth(structure: Structure, scene_preset: str) -> StructureTruth:
+    """The log's truth about the structure: the part of each face (in the order of the logged mesh), the
+    part names, and the texture classes the scene's look paints by height."""
+    return StructureTruth(
+        face_part=tuple(int(p) for p in structure.face_part),
+        part_names=dict(PART_NAMES),
+        texture_bands=texture_bands(scene_preset, structure.config.foundation_height_m),
+    )

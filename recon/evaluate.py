@@ -25,18 +25,15 @@ Definitions (site frame, z up, metres; thresholds t, default 2, 5, 10 cm):
 - Bands and parts. A reconstructed point belongs to the band / part of its closest true surface point; a
   truth sample to its own. The "foundation" band is the foundation part (the concrete plinth, 0.6 m high,
   its top included), plus anything below the first band edge; the other bands are z slices
-  [edge_i, edge_i+1) and [last edge, ∞). Parts come from `flightsim.world.structure` when the truth mesh is
-  the default simulated turbine (matched vertex by vertex); otherwise only bands are reported.
-
-Texture classes (my reading of flightsim/world/appearance.py, "white" look; the rule `band_texture`):
-- "textured": the foundation (paint_concrete: 9 % multi-scale mottling, 5 % texel noise, aggregate specks,
-  formwork lines) and the splash zone just above it (soil splash of up to 25 % darkening decaying with
-  e-folding height 0.35 m: above ~1.0 m over the foundation, i.e. z ≈ 1.6 m, it is weaker than the paint
-  noise). Rule: the foundation band, and any band whose top is ≤ `textured_top_m` (1.6 m).
-- "mixed": bands whose top is ≤ `door_top_m` (3.1 m): white paint except the access door (z 0.86–3.04 m,
-  about 1 m of the ~14 m circumference at θ = −90°) with its frame, hinges, grille, sign and bolts.
-- "white": everything else — paint noise 1 %, fine noise 0.6 %, faint streaks, weld seams every 2.8 m.
-  This is the surface on which the paper's SfM failed.
+  [edge_i, edge_i+1) and [last edge, ∞).
+- Parts and texture classes are the simulator's truth: the log's structure truth attachment (copied by
+  ingest to ingest/structure_truth.json) gives the part of every face of the true mesh, the part names
+  and the texture class of the surface by height ("textured", "mixed" — the white look's base with its
+  door —, "white", the surface on which the paper's SfM failed). A band takes the class of the lowest
+  texture band that reaches its top; the foundation band is "textured". A log of contract 1 has no such
+  attachment: then parts are found only when the truth mesh is the default simulated turbine (matched
+  vertex by vertex against flightsim's), texture classes come from `textured_top_m` and `door_top_m`,
+  and the result's warnings say so.
 The aggregate rows "textured" and "white" pool the bands of that class.
 """
 
@@ -54,6 +51,7 @@ import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
 from recon.frames import FrameRecord, read_frames_json
@@ -109,23 +107,64 @@ class TruthSamples:
     band: NDArray[np.int64]
 
 
+@dataclass(frozen=True)
+class TruthParts:
+    """Per-face part ids of the truth mesh with the part names, and the texture classes by height (None:
+    from the configuration). `source` says where they came from."""
+
+    face_part: NDArray[np.int64]
+    names: dict[int, str]
+    texture_bands: tuple[lc.TextureBand, ...] | None
+    source: str
+
+    @property
+    def foundation(self) -> int | None:
+        return next((p for p, n in self.names.items() if n == "foundation"), None)
+
+
 # --------------------------------------------------------------------------- truth: mesh, parts, samples
 
 
-def load_truth_mesh(path: Path) -> tuple[trimesh.Trimesh, NDArray[np.int64] | None]:
-    """The true surface (site frame) and its per-face part ids when it is the simulated default turbine."""
+def load_truth_mesh(path: Path) -> tuple[trimesh.Trimesh, TruthParts | None]:
+    """The true surface (site frame) and its parts: from the structure truth beside it
+    (lc.ATTACHMENT_STRUCTURE_TRUTH, as ingest copies it), else — a log of contract 1 — by matching the
+    simulated default turbine; None when neither applies."""
+    path = Path(path)
     try:
-        mesh = trimesh.load(Path(path), process=False, force="mesh")
+        mesh = trimesh.load(path, process=False, force="mesh")
     except (OSError, ValueError) as exc:
         raise InputFileError(f"{path}: cannot read the structure mesh ({exc})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputFileError(f"{path}: no triangles in the structure mesh")
-    return mesh, structure_parts(mesh)
+    truth_path = path.with_name(lc.ATTACHMENT_STRUCTURE_TRUTH)
+    if truth_path.is_file():
+        try:
+            truth = lc.StructureTruth.from_json(truth_path.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise InputFileError(f"{truth_path}: {exc}") from None
+        if len(truth.face_part) != len(mesh.faces):
+            raise InputFileError(
+                f"{truth_path}: {len(truth.face_part)} face part ids for the {len(mesh.faces)} faces "
+                f"of {path}"
+            )
+        parts = TruthParts(
+            np.asarray(truth.face_part, dtype=np.int64), dict(truth.part_names), truth.texture_bands, "log"
+        )
+        return mesh, parts
+    face_part = structure_parts(mesh)
+    if face_part is None:
+        return mesh, None
+    from flightsim.world.structure import PART_NAMES
+
+    return mesh, TruthParts(face_part, dict(PART_NAMES), None, FALLBACK_SOURCE)
+
+
+FALLBACK_SOURCE = "default simulated turbine (the log has no structure truth: log contract 1)"
 
 
 def structure_parts(mesh: trimesh.Trimesh) -> NDArray[np.int64] | None:
     """Per-face part ids (flightsim.world.structure PART_*) when `mesh` is, vertex for vertex, the default
-    simulated turbine (the log stores the mesh without part ids); None otherwise."""
+    simulated turbine: the fallback for logs without the structure truth; None otherwise."""
     from flightsim.world.structure import StructureConfig, build_turbine
 
     ref = build_turbine(StructureConfig())
@@ -138,12 +177,11 @@ def structure_parts(mesh: trimesh.Trimesh) -> NDArray[np.int64] | None:
     return ref.face_part.copy()
 
 
-def part_names(parts: NDArray[np.int64] | None) -> dict[int, str]:
-    from flightsim.world.structure import PART_NAMES
-
+def part_names(parts: TruthParts | None) -> dict[int, str]:
+    """Names of the parts present in the mesh."""
     if parts is None:
         return {}
-    return {int(p): PART_NAMES.get(int(p), f"part{p}") for p in np.unique(parts)}
+    return {int(p): parts.names.get(int(p), f"part{p}") for p in np.unique(parts.face_part)}
 
 
 def sample_surface_stratified(
@@ -162,29 +200,36 @@ def sample_surface_stratified(
     return pts, face
 
 
-def band_index(z_m: F64, part: NDArray[np.int64], edges_m: Sequence[float]) -> NDArray[np.int64]:
+def band_index(
+    z_m: F64, part: NDArray[np.int64], edges_m: Sequence[float], foundation_part: int | None
+) -> NDArray[np.int64]:
     """0 = foundation (the foundation part, or below the first edge); k ≥ 1 = [edge_k-1, edge_k), the last
     band open above."""
-    from flightsim.world.structure import PART_FOUNDATION
-
     b = np.searchsorted(np.asarray(edges_m, dtype=float), z_m, side="right").astype(np.int64)
-    b[part == PART_FOUNDATION] = 0
+    if foundation_part is not None:
+        b[part == foundation_part] = 0
     return b
 
 
-def band_labels(cfg: EvalConfig) -> list[tuple[str, tuple[float, float | None], str]]:
-    """(name, (z_lo, z_hi or None), texture class) per band, index = band number."""
+def band_labels(
+    cfg: EvalConfig, parts: TruthParts | None = None
+) -> list[tuple[str, tuple[float, float | None], str]]:
+    """(name, (z_lo, z_hi or None), texture class) per band, index = band number. The texture classes are
+    the structure truth's when `parts` carries them, else the configuration's."""
+    bands = parts.texture_bands if parts is not None else None
     e = cfg.band_edges_m
     out: list[tuple[str, tuple[float, float | None], str]] = [("foundation", (0.0, e[0]), "textured")]
     for k in range(len(e)):
         hi = e[k + 1] if k + 1 < len(e) else None
         name = f"z {e[k]:g}–{hi:g} m" if hi is not None else f"z > {e[k]:g} m"
-        out.append((name, (e[k], hi), band_texture(hi, cfg)))
+        texture = band_texture(hi, cfg) if bands is None else lc.texture_class_at(bands, hi)
+        out.append((name, (e[k], hi), texture))
     return out
 
 
 def band_texture(z_top_m: float | None, cfg: EvalConfig) -> str:
-    """Texture class of a band above the foundation from its top (module docstring states the rule)."""
+    """Texture class of a band above the foundation from its top, for logs without the structure truth:
+    "textured" up to `textured_top_m`, "mixed" up to `door_top_m`, "white" above."""
     if z_top_m is not None and z_top_m <= cfg.textured_top_m + 1e-9:
         return "textured"
     if z_top_m is not None and z_top_m <= cfg.door_top_m + 1e-9:
@@ -203,12 +248,13 @@ def _scene(mesh: trimesh.Trimesh):  # open3d type, imported lazily
     return scene
 
 
-def truth_samples(mesh: trimesh.Trimesh, parts: NDArray[np.int64] | None, cfg: EvalConfig) -> TruthSamples:
+def truth_samples(mesh: trimesh.Trimesh, parts: TruthParts | None, cfg: EvalConfig) -> TruthSamples:
     rng = np.random.default_rng(cfg.seed)
     pts, face = sample_surface_stratified(mesh, cfg.truth_spacing_m, rng)
     normals = np.asarray(mesh.face_normals, dtype=float)[face]
-    part = parts[face] if parts is not None else np.full(face.size, PART_UNKNOWN, dtype=np.int64)
-    return TruthSamples(pts, normals, part, band_index(pts[:, 2], part, cfg.band_edges_m))
+    part = parts.face_part[face] if parts is not None else np.full(face.size, PART_UNKNOWN, dtype=np.int64)
+    foundation = parts.foundation if parts is not None else None
+    return TruthSamples(pts, normals, part, band_index(pts[:, 2], part, cfg.band_edges_m, foundation))
 
 
 # --------------------------------------------------------------------------- observed truth
@@ -354,7 +400,7 @@ def _score(
     cfg: EvalConfig,
     samples: TruthSamples,
     observed: NDArray[np.bool_] | None,
-    parts: NDArray[np.int64] | None,
+    parts: TruthParts | None,
     scene: Any,
 ) -> dict[str, Any]:
     """`completeness(kept_points) -> distances (N_samples,)` is the reconstruction-to-truth direction."""
@@ -373,8 +419,10 @@ def _score(
     outside, ground = _region_mask(points, dist, truth_mesh, cfg)
     keep = ~(outside | ground)
     acc = dist[keep]
-    p_part = parts[prim[keep]] if parts is not None else np.full(acc.size, PART_UNKNOWN, dtype=np.int64)
-    p_band = band_index(closest[keep, 2], p_part, cfg.band_edges_m)
+    p_part = (
+        parts.face_part[prim[keep]] if parts is not None else np.full(acc.size, PART_UNKNOWN, dtype=np.int64)
+    )
+    p_band = band_index(closest[keep, 2], p_part, cfg.band_edges_m, parts.foundation if parts else None)
     comp = completeness(points[keep])
     obs = np.ones(len(comp), dtype=bool) if observed is None else np.asarray(observed, dtype=bool)
     if obs.shape != comp.shape:
@@ -393,7 +441,7 @@ def _score(
         },
         "overall": _metrics(acc, comp[obs], comp, th),
     }
-    labels = band_labels(cfg)
+    labels = band_labels(cfg, parts)
     bands = []
     for b, (name, (z_lo, z_hi), texture) in enumerate(labels):
         pm, tm = p_band == b, samples.band == b
@@ -427,15 +475,16 @@ def evaluate_points(
     cfg: EvalConfig,
     observed_truth: NDArray[np.bool_] | None = None,
     *,
-    parts: NDArray[np.int64] | None = None,
+    parts: TruthParts | None = None,
     samples: TruthSamples | None = None,
 ) -> dict[str, Any]:
     """Accuracy / completeness / F-score of a point cloud (N, 3), site frame, against `truth_mesh`.
 
     `observed_truth` is a mask over the truth samples (`truth_samples(truth_mesh, parts, cfg)`, or the
     `samples` given) — e.g. `observed_counts(...) >= cfg.min_views`; None: every sample counts as observed.
-    `parts` are per-face part ids of `truth_mesh` (None: bands only). Returns a JSON-ready dict: counts,
-    "overall", "bands" (list), "textures" (textured / mixed / white pooled), "parts" (when known).
+    `parts` are the parts of `truth_mesh` (`load_truth_mesh`; None: bands only). Returns a JSON-ready
+    dict: counts, "overall", "bands" (list), "textures" (textured / mixed / white pooled), "parts" (when
+    known).
     """
     samples = truth_samples(truth_mesh, parts, cfg) if samples is None else samples
     scene = _scene(truth_mesh)
@@ -456,7 +505,7 @@ def evaluate_mesh(
     cfg: EvalConfig,
     observed_truth: NDArray[np.bool_] | None = None,
     *,
-    parts: NDArray[np.int64] | None = None,
+    parts: TruthParts | None = None,
     samples: TruthSamples | None = None,
 ) -> dict[str, Any]:
     """As `evaluate_points` for a reconstructed mesh: accuracy over points sampled (seeded) on the faces
@@ -547,6 +596,7 @@ def evaluate_run(layout: RunLayout, cfg: EvalConfig) -> dict[str, Any] | None:
             "faces": int(len(truth_mesh.faces)),
             "area_m2": float(truth_mesh.area),
             "parts_known": parts is not None,
+            "parts_source": parts.source if parts is not None else None,
             "samples": int(len(samples.points_m)),
             "spacing_m": cfg.truth_spacing_m,
             "observed": int(observed.sum()),
@@ -558,6 +608,12 @@ def evaluate_run(layout: RunLayout, cfg: EvalConfig) -> dict[str, Any] | None:
         "mesh": None,
         "warnings": [],
     }
+    if parts is None or parts.texture_bands is None:
+        result["warnings"].append(
+            f"{layout.structure_ply}: the log carried no structure truth (log contract 1): "
+            + ("parts from the " + FALLBACK_SOURCE.split(" (")[0] if parts is not None else "no parts")
+            + "; texture classes from [evaluate] textured_top_m and door_top_m"
+        )
     if layout.fused_ply.is_file():
         pts = read_points(layout.fused_ply)
         if len(pts) == 0:

@@ -297,6 +297,7 @@ def ingest(
             )
         )
     _publish(layout, tmp, frames, site_md, structure, truth_poses if has_truth else None, defects)
+    _publish_structure_truth(layout, paths, indexes, cfg.read_ground_truth)
     layout.write_json(layout.trajectories_json, trajectories_doc(tracks, t0_ns))
     report = {
         "logs": log_reports,
@@ -312,6 +313,23 @@ def ingest(
     }
     # ROS drivers publish CameraInfo with every image: say each problem once.
     return IngestOutput(frames, has_priors, report, list(dict.fromkeys(warnings)), inputs)
+
+
+def _publish_structure_truth(
+    layout: RunLayout, paths: Sequence[Path], indexes: Sequence[mr.LogIndex], read_truth: bool
+) -> None:
+    """The simulator's structure truth (part ids per face, texture classes), copied verbatim beside
+    structure.ply under its attachment name, for scoring; a log without one (a real log, or one of log
+    contract 1) leaves none."""
+    target = layout.structure_ply.with_name(lc.ATTACHMENT_STRUCTURE_TRUTH)
+    for path, index in zip(paths, indexes):
+        if read_truth and any(a.name == lc.ATTACHMENT_STRUCTURE_TRUTH for a in index.attachments):
+            with mr.McapLog(path) as log:
+                data = log.attachment(lc.ATTACHMENT_STRUCTURE_TRUTH)
+            if data is not None:
+                atomic_write_bytes(target, data)
+                return
+    target.unlink(missing_ok=True)
 
 
 def _publish(

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from aerial_common import logcontract as lc
+from aerial_common.errors import InputFileError
 from flightsim.world.structure import StructureConfig, build_turbine
 from recon import evaluate as ev
 from recon.frames import FrameRecord, write_frames_json
@@ -192,11 +194,15 @@ def test_bands_and_textures() -> None:
     assert "overall" in text and "z 2–3.5 m" in text and "F@5cm" in text
 
 
-def test_structure_parts_recognise_the_simulated_turbine() -> None:
+def test_structure_parts_recognise_the_simulated_turbine(tmp_path) -> None:
     s = build_turbine(StructureConfig())
     mesh = trimesh.Trimesh(np.asarray(s.mesh.vertices, dtype=np.float32), s.mesh.faces, process=False)
     parts = ev.structure_parts(mesh)
     assert parts is not None and np.array_equal(parts, s.face_part)
+    path = tmp_path / "structure.ply"
+    mesh.export(path)
+    _, fallback = ev.load_truth_mesh(path)  # no structure truth beside it: a log of contract 1
+    assert fallback is not None and fallback.source == ev.FALLBACK_SOURCE and fallback.foundation == 0
     moved = mesh.copy()
     moved.apply_translation([0.01, 0.0, 0.0])
     assert ev.structure_parts(moved) is None
@@ -234,3 +240,67 @@ def test_evaluate_run(tmp_path) -> None:
     assert f["precision"]["2cm"] == pytest.approx(1.0) and f["recall"]["2cm"] > 0.99
     assert json.loads(layout.eval_json.read_text())["fused"]["overall"]["points"] == f["points"]
     assert "fused" in ev.format_eval(r)
+    assert r["truth"]["parts_source"] is None
+    assert any("no structure truth (log contract 1)" in w for w in r["warnings"])
+
+
+def _box_truth(mesh: trimesh.Trimesh, bands: tuple[lc.TextureBand, ...]) -> lc.StructureTruth:
+    """The box's bottom faces as the "foundation" part (id 7), the rest as the "tower" (id 3)."""
+    face_part = np.where(np.asarray(mesh.face_normals)[:, 2] < -0.5, 7, 3)
+    return lc.StructureTruth(tuple(int(p) for p in face_part), {7: "foundation", 3: "tower"}, bands)
+
+
+def test_parts_and_textures_come_from_the_structure_truth(tmp_path) -> None:
+    """The log's structure truth names the parts and the texture classes: nothing is rebuilt from the
+    simulator (the part ids and names are ones flightsim does not use)."""
+    box = _box()
+    path = tmp_path / "structure.ply"
+    box.export(path)
+    truth = _box_truth(box, (lc.TextureBand("textured", None),))
+    (tmp_path / lc.ATTACHMENT_STRUCTURE_TRUTH).write_bytes(truth.to_json())
+    mesh, parts = ev.load_truth_mesh(path)
+    assert parts is not None and parts.source == "log" and parts.foundation == 7
+    np.testing.assert_array_equal(parts.face_part, truth.face_part)
+    cfg = _cfg(band_edges_m=(0.6, 2.0, 2.4))
+    pts, _ = _surface_points(mesh, 0.01, seed=3)
+    r = ev.evaluate_points(pts, mesh, cfg, parts=parts)
+    assert {b["texture"] for b in r["bands"]} == {"textured"}  # the textured look: every band
+    assert set(r["parts"]) == {"foundation", "tower"}
+    assert r["parts"]["tower"]["precision"]["2cm"] == pytest.approx(1.0)
+    bottom = next(b for b in r["bands"] if b["band"] == "foundation")
+    assert bottom["truth_samples"] > 0  # the foundation part's samples (z = 1.5 m) are in band 0
+    white = _box_truth(
+        mesh, (lc.TextureBand("textured", 1.6), lc.TextureBand("mixed", 2.0), lc.TextureBand("white", None))
+    )
+    (tmp_path / lc.ATTACHMENT_STRUCTURE_TRUTH).write_bytes(white.to_json())
+    labels = ev.band_labels(cfg, ev.load_truth_mesh(path)[1])
+    assert [t for _, _, t in labels] == ["textured", "mixed", "white", "white"]
+
+
+def test_structure_truth_must_match_the_mesh(tmp_path) -> None:
+    box = _box()
+    path = tmp_path / "structure.ply"
+    box.export(path)
+    truth = _box_truth(box, (lc.TextureBand("white", None),))
+    short = lc.StructureTruth(truth.face_part[:-1], truth.part_names, truth.texture_bands)
+    (tmp_path / lc.ATTACHMENT_STRUCTURE_TRUTH).write_bytes(short.to_json())
+    with pytest.raises(InputFileError, match="11 face part ids for the 12 faces"):
+        ev.load_truth_mesh(path)
+    (tmp_path / lc.ATTACHMENT_STRUCTURE_TRUTH).write_bytes(b'{"face_part": [1]}')
+    with pytest.raises(InputFileError, match="malformed"):
+        ev.load_truth_mesh(path)
+
+
+def test_structure_truth_round_trip_and_bands() -> None:
+    truth = lc.StructureTruth(
+        (0, 1, 1),
+        {0: "foundation", 1: "tower"},
+        (lc.TextureBand("textured", 1.6), lc.TextureBand("white", None)),
+    )
+    assert lc.StructureTruth.from_json(truth.to_json()) == truth
+    assert lc.texture_class_at(truth.texture_bands, 1.0) == "textured"
+    assert lc.texture_class_at(truth.texture_bands, 8.0) == "white"
+    assert lc.texture_class_at(truth.texture_bands, None) == "white"
+    bad = lc.StructureTruth((0,), {0: "x"}, (lc.TextureBand("shiny", None),))
+    with pytest.raises(ValueError, match="texture bands"):
+        lc.StructureTruth.from_json(bad.to_json())

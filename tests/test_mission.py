@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from aerial_common import logcontract as lc
 from aerial_common.frames import RigidTransform, Rotation
 from flightsim.cli import app
 from flightsim.metrics import mission_metrics
@@ -93,6 +94,10 @@ def test_fly_writes_a_log_that_reads_back(tmp_path, tiny_mission):
     assert summary.ground_truth and summary.site.georeference is not None
     assert m["coverage"]["flown"]["n_frames"] == m["log"]["frames"]["agent1"]
     assert not list(out.glob("*.part"))
+    # The structure truth: a part per face of the logged mesh, the white look's texture classes.
+    truth = lc.StructureTruth.from_json(summary.attachments[lc.ATTACHMENT_STRUCTURE_TRUTH])
+    assert truth.part_names[0] == "foundation" and set(truth.face_part) >= {0, 1}
+    assert [b.texture for b in truth.texture_bands] == ["textured", "mixed", "white"]
 
 
 def test_every_defect_of_the_sample_is_seen_by_two_frames(sample_log):
@@ -106,6 +111,9 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames(sample_log):
 
     cfg = load_mission(ROOT / "configs" / "sample.toml")
     summary = check_log(sample_log)
+    # A log of contract 1 (the shipped sample) still reads; it has no structure truth.
+    assert summary.recording["contract_version"] == "1"
+    assert lc.ATTACHMENT_STRUCTURE_TRUTH not in summary.attachments
     defects = [Defect.from_dict(d) for d in json.loads(summary.attachments["ground_truth_defects.json"])]
     camera = Camera(cfg.camera)
     poses = []

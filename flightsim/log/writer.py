@@ -577,6 +577,16 @@ class McapLogWriter:
             f.proto(lc.TOPIC_SITE_STRUCTURE, SceneUpdate(entities=[entity]), self._start_ns)
             f.attachment(lc.ATTACHMENT_STRUCTURE_PLY, lc.MEDIA_TYPE_PLY, ply, self._start_ns)
 
+    def structure_truth(self, truth: lc.StructureTruth) -> None:
+        """The simulator's truth about the structure model (part id per face, part names, texture classes):
+        a JSON attachment for scoring, beside the structure.ply it describes."""
+        self._check_open()
+        if not self.ground_truth:
+            return
+        data = truth.to_json()
+        for f in self._all_files:
+            f.attachment(lc.ATTACHMENT_STRUCTURE_TRUTH, lc.MEDIA_TYPE_JSON, data, self._start_ns)
+
     def defects_truth(self, defects: Iterable[Mapping[str, Any]]) -> None:
         """Seeded defects (ground truth): a JSON attachment for scoring and /truth/defects for viewing."""
         self._check_open()

@@ -24,10 +24,30 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from aerial_common.logcontract import TextureBand
+
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
 PRESETS = ("white", "textured")
+
+# Where the white look's base features end, above the foundation's top: the splash zone's darkening (25 %,
+# e-folding 0.35 m) falls under the paint noise 1 m up; the access door with its frame reaches 2.5 m.
+SPLASH_TOP_ABOVE_BASE_M = 1.0
+DOOR_TOP_ABOVE_BASE_M = 2.5
+
+
+def texture_bands(preset: str, base_z_m: float) -> tuple[TextureBand, ...]:
+    """Texture classes of the painted surface by height, bottom up, for the log's structure truth: in the
+    white look, "textured" up to the splash zone's top, "mixed" up to the door's, "white" above; in the
+    textured look, "textured" everywhere. (The foundation's concrete is textured in both.)"""
+    if preset == "textured":
+        return (TextureBand("textured", None),)
+    return (
+        TextureBand("textured", base_z_m + SPLASH_TOP_ABOVE_BASE_M),
+        TextureBand("mixed", base_z_m + DOOR_TOP_ABOVE_BASE_M),
+        TextureBand("white", None),
+    )
 
 
 @dataclass(frozen=True)
