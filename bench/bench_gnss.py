@@ -53,9 +53,9 @@ def _simulated_fixes(
 
     import open3d as o3d
     import trimesh
-    from flightsim.sensors.gnss import GnssConfig, GnssReceiver
 
     from aerial_common.geodesy import site_to_wgs84
+    from flightsim.sensors.gnss import GnssConfig, GnssReceiver
 
     mesh = trimesh.load(io.BytesIO(ply), file_type="ply", process=False, force="mesh")
     scene = o3d.t.geometry.RaycastingScene()

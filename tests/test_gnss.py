@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from flightsim.sensors.gnss import GnssConfig, GnssReceiver
 
 from aerial_common import logcontract as lc
 from aerial_common.geodesy import site_to_wgs84
 from flightsim.interfaces import GnssFix
 from flightsim.log.writer import McapLogWriter
+from flightsim.sensors.gnss import GnssConfig, GnssReceiver
 from recon import mcap_reader as mr
 from recon.smoother import GnssSeries, RangeSeries, SmootherConfig, smooth_trajectory
 from tests.test_ingest import SITE
