@@ -8,6 +8,11 @@ Conventions are converted here and nowhere else:
 - Pose priors are CARTESIAN camera centres in the site frame (metres) with a 3x3 covariance (m²), so
   prior-weighted bundle adjustment leaves the model in the site frame, metric.
 
+Working size (recon.worksize): SfM runs on images no larger than its working size, with cameras scaled to
+it (`scale_camera`: focal lengths and principal point by the per-axis ratios of the sizes, distortion
+unchanged), so every pixel threshold keeps its meaning whatever the camera; `SparseModel.rescale_images`
+scales the model's cameras and keypoints back to the original image size before it is written.
+
 COLMAP's glog output goes to a file: `colmap_log(path)` routes glog to stderr and points file
 descriptor 2 at the file for the duration (glog's own file sink appends a time stamp and pid to the
 name, so it cannot write a given path). Anything else the process writes to fd 2 meanwhile lands
@@ -45,6 +50,7 @@ __all__ = [
     "camera_from_opencv",
     "opencv_K_from_camera",
     "self_calibration_camera",
+    "scale_camera",
     "colmap_log",
     "create_database",
     "extract_sift",
@@ -94,6 +100,16 @@ def self_calibration_camera(width: int, height: int, focal_factor: float = 1.2) 
     COLMAP default guess), principal point at the image centre, no prior on the focal length."""
     f = focal_factor * max(width, height)
     return CameraSpec("SIMPLE_RADIAL", width, height, (f, width / 2.0, height / 2.0, 0.0), False)
+
+
+def scale_camera(spec: CameraSpec, width: int, height: int) -> CameraSpec:
+    """The camera for the same images resampled to `width` x `height` (COLMAP's Camera.rescale: focal
+    lengths and principal point scaled per axis; one focal length by the mean of the two ratios)."""
+    if (spec.width, spec.height) == (width, height):
+        return spec
+    cam = _camera(spec)
+    cam.rescale(int(width), int(height))
+    return _spec(cam)
 
 
 def opencv_K_from_camera(spec: CameraSpec) -> F64:
@@ -242,7 +258,9 @@ class SiftOptions:
     num_threads: int = 2  # 0: all cores
     max_num_features: int = 8192
     peak_threshold: float = 0.02 / 3.0  # COLMAP's default
-    max_image_size: int = 0  # 0: full size
+    # 0: full size; else SIFT on the image downscaled to this long side, keypoints scaled back to the
+    # image's size (COLMAP's extractor scales them to the camera's size, which must equal the image's)
+    max_image_size: int = 0
     first_octave: int = -1  # COLMAP's default -1 upsamples the image 2x first; 0 does not (4x less work)
 
 
@@ -269,10 +287,17 @@ def extract_sift(db_path: Path, image_dir: Path, names: Sequence[str], opts: Sif
     )
 
 
-def _opencv_sift(path: Path, opts: SiftOptions) -> tuple[np.ndarray, np.ndarray]:
+def _opencv_sift(
+    path: Path, opts: SiftOptions, camera_size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if grey is None:
         raise InputFileError(f"{path}: not a readable image")
+    if (grey.shape[1], grey.shape[0]) != camera_size:
+        # Keypoints are in the camera's pixels: an image of another size would misplace all of them.
+        raise InputFileError(
+            f"{path}: {grey.shape[1]}x{grey.shape[0]} px, but its camera is {camera_size[0]}x{camera_size[1]}"
+        )
     factor = 1.0
     if opts.max_image_size > 0 and max(grey.shape) > opts.max_image_size:
         factor = opts.max_image_size / max(grey.shape)
@@ -314,7 +339,10 @@ def extract_sift_opencv(db_path: Path, image_dir: Path, names: Sequence[str], op
     every image of a database must come from the same extractor."""
     image_dir = Path(image_dir)
     with pycolmap.Database.open(Path(db_path)) as db:
-        ids = {im.name: im.image_id for im in db.read_all_images()}
+        cams = {c.camera_id: (int(c.width), int(c.height)) for c in db.read_all_cameras()}
+        images = db.read_all_images()
+        ids = {im.name: im.image_id for im in images}
+        sizes = {im.name: cams[im.camera_id] for im in images}
     missing = [n for n in names if n not in ids]
     if missing:
         raise ValueError(f"{db_path}: image {missing[0]!r} is not in the database")
@@ -323,7 +351,7 @@ def extract_sift_opencv(db_path: Path, image_dir: Path, names: Sequence[str], op
     try:
         workers = opts.num_threads if opts.num_threads > 0 else (os.cpu_count() or 1)
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            results = pool.map(lambda n: _opencv_sift(image_dir / n, opts), names)
+            results = pool.map(lambda n: _opencv_sift(image_dir / n, opts, sizes[n]), names)
             with pycolmap.Database.open(Path(db_path)) as db:
                 for name, (kp, desc) in zip(names, results):
                     db.write_keypoints(ids[name], kp)
@@ -556,6 +584,31 @@ class SparseModel:
             self._rec, Path(db_path), Path(image_dir), scratch_dir, clear_points=True, options=po
         )
         shutil.rmtree(scratch_dir, ignore_errors=True)
+
+    def rescale_images(self, sizes: dict[str, tuple[int, int]]) -> None:
+        """Scale the cameras and keypoints to the image sizes (image name -> (width, height)) in place, e.g.
+        from SfM's working size back to the originals; the points' reprojection errors are recomputed (in
+        pixels of the new size). Images not named keep their camera's size."""
+        target: dict[int, tuple[int, int]] = {}
+        for im in self._rec.images.values():
+            if im.name in sizes:
+                size = tuple(int(v) for v in sizes[im.name])
+                if target.setdefault(im.camera_id, size) != size:
+                    raise ValueError(f"camera {im.camera_id}: its images differ in size, e.g. {im.name!r}")
+        ratios: dict[int, F64] = {}
+        for camera_id, (w, h) in target.items():
+            cam = self._rec.cameras[camera_id]
+            if (int(cam.width), int(cam.height)) != (w, h):
+                ratios[camera_id] = np.array([w / cam.width, h / cam.height])
+                cam.rescale(w, h)
+        if not ratios:
+            return
+        for im in self._rec.images.values():
+            ratio = ratios.get(im.camera_id)
+            if ratio is not None:
+                for p in im.points2D:
+                    p.xy = np.asarray(p.xy) * ratio
+        self._rec.update_point_3d_errors()
 
     def observations_per_image(self) -> dict[str, int]:
         """Image name -> number of its keypoints that are observations of a 3-D point."""

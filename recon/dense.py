@@ -5,8 +5,9 @@ surface mesh and its browser copy, all in the site frame (z up, metres).
 
 Steps (each timed in the report):
 1. workspace: a COLMAP dense workspace under `layout.dense_workspace` from `layout.model_dir` and the
-   original images — `undistort_images` when a camera has distortion, else the model and hard links
-   (or copies) of the images, which is lossless and instant;
+   original images at the dense working size (`max_image_size_px`) — `undistort_images` when a camera
+   has distortion or is larger, else the model and hard links (or copies) of the images, which is
+   lossless and instant;
 2. views: neighbours and depth ranges per registered view from the sparse model (recon/dense_views.py);
 3. depth maps: CPU — SGBM pairs, then the geometric consistency pass (recon/depth.py) in a process pool
    of `num_workers`, each task loading its few images / maps and returning small stats, so memory stays
@@ -60,6 +61,7 @@ from recon.depth import DepthConfig, GeometricTask, PhotometricTask, TaskStats
 from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir
 from recon.layout import RunLayout
 from recon.mesh import FusionConfig, MeshConfig, build_mesh, fuse
+from recon.worksize import needs_resize
 
 WORKSPACE_VERSION = 2  # bump when the maps' meaning or their filters change (2: hole rims kept)
 
@@ -74,6 +76,13 @@ class DenseConfig:
     keep_photometric: bool = spec(False, doc="keep the per-view SGBM maps (*.photometric.bin) afterwards")
     views: ViewSelectionConfig = spec(default_factory=ViewSelectionConfig, doc="neighbour views, depth range")
     depth: DepthConfig = spec(default_factory=DepthConfig, doc="SGBM, pair combination, consistency filter")
+    max_image_size_px: int = spec(
+        1600,
+        lo=0,
+        hi=100000,
+        doc="the dense working size: the workspace's images are resampled to this long side when larger "
+        "(cameras scaled with them); depth maps, fusion and mesh colours work there. 0: full size",
+    )
     cuda_max_image_size: int = spec(-1, lo=-1, hi=100000, doc="PatchMatch image size cap, px (-1: full)")
     cuda_window_radius: int = spec(5, lo=1, hi=32, doc="PatchMatch window radius, px (COLMAP default 5)")
     roi_margin_m: float = spec(
@@ -122,6 +131,7 @@ def _workspace_key(layout: RunLayout, cfg: DenseConfig, backend: str, names: Ite
         "selection": to_dict(cfg.views),
         "depth": to_dict(cfg.depth),
         "cuda": (cfg.cuda_max_image_size, cfg.cuda_window_radius),
+        "max_image_size_px": cfg.max_image_size_px,
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
@@ -140,9 +150,21 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def prepare_workspace(model_dir: Path, image_dir: Path, workspace: Path, key: str) -> bool:
+def prepare_workspace(
+    model_dir: Path,
+    image_dir: Path,
+    workspace: Path,
+    key: str,
+    max_image_size_px: int = 0,
+    log: Path | None = None,
+) -> bool:
     """A dense workspace for the model (see DENSE_INTERFACES.md); an existing one with the same key is
-    kept (returns True: resumed). Built beside its final place and renamed."""
+    kept (returns True: resumed). Built beside its final place and renamed.
+
+    Pinhole cameras at no more than `max_image_size_px` (0: any size): the model and hard links of the
+    images. Otherwise COLMAP's undistorter writes undistorted images and cameras at that size, one image at
+    a time (one full-size decode in memory), each warped at full resolution and then resized (no aliasing);
+    its log goes to `log`."""
     workspace = Path(workspace)
     try:
         if json.loads(_key_path(workspace).read_text(encoding="utf-8")).get("key") == key:
@@ -153,8 +175,9 @@ def prepare_workspace(model_dir: Path, image_dir: Path, workspace: Path, key: st
     shutil.rmtree(tmp, ignore_errors=True)
     rec = pycolmap.Reconstruction(Path(model_dir))
     pinhole = all(c.model.name in ("PINHOLE", "SIMPLE_PINHOLE") for c in rec.cameras.values())
+    small = all(not needs_resize(c.width, c.height, max_image_size_px) for c in rec.cameras.values())
     names = sorted(im.name for im in rec.images.values() if im.has_pose)
-    if pinhole:
+    if pinhole and small:
         (tmp / "sparse").mkdir(parents=True)
         (tmp / "stereo").mkdir()
         rec.write(tmp / "sparse")
@@ -162,7 +185,14 @@ def prepare_workspace(model_dir: Path, image_dir: Path, workspace: Path, key: st
             _link_or_copy(Path(image_dir) / name, tmp / "images" / name)
     else:
         tmp.mkdir(parents=True)
-        pycolmap.undistort_images(tmp, Path(model_dir), Path(image_dir), image_names=names)
+        opts = pycolmap.UndistortCameraOptions()
+        opts.max_image_size = max_image_size_px if max_image_size_px > 0 else -1
+        opts.warp_options.direct_warp_min_scale = 1.0
+        with colmap_log(log):
+            pycolmap.undistort_images(
+                tmp, Path(model_dir), Path(image_dir), image_names=names, undistort_options=opts,
+                num_threads=1,
+            )  # fmt: skip
     for sub in ("depth_maps", "normal_maps"):
         (tmp / "stereo" / sub).mkdir(parents=True, exist_ok=True)
     atomic_write_text(_key_path(tmp), json.dumps({"key": key}) + "\n")
@@ -359,7 +389,10 @@ def run_dense(
 
     t0 = time.perf_counter()
     key = _workspace_key(layout, cfg, backend, registered)
-    resumed = prepare_workspace(layout.model_dir, layout.images_dir, layout.dense_workspace, key)
+    resumed = prepare_workspace(
+        layout.model_dir, layout.images_dir, layout.dense_workspace, key, cfg.max_image_size_px,
+        layout.colmap_log,
+    )  # fmt: skip
     ws = layout.dense_workspace
     timings["workspace"] = time.perf_counter() - t0
     report["workspace_resumed"] = resumed

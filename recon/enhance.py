@@ -1,5 +1,5 @@
-"""Contrast enhancement of keyframes: CLAHE (Pizer et al. 1987, as in the source paper) on the luminance
-channel, colours kept.
+"""The images SfM reads: the keyframes at SfM's working size (recon.worksize), with contrast enhancement by
+CLAHE (Pizer et al. 1987, as in the source paper) on the luminance channel, colours kept.
 
 Colour images are converted to LAB (8-bit) or YCrCb (8- and 16-bit) and CLAHE runs on L / Y only;
 grey images are equalised directly. The originals are never touched: enhanced copies go to the
@@ -7,11 +7,17 @@ caller's output directory under the same image name (recon.frames.image_name), e
 temporary name and renamed. A manifest in the output directory records the settings and the images
 done, so a rerun with the same settings skips them (resumable) and a rerun with other settings redoes
 everything. Images are BGR(A) / grey numpy arrays as OpenCV reads them.
+
+With `max_side_px` set, an image larger than that is decoded at the working size (recon.worksize) and
+enhanced there; `clahe=False` writes plain copies at the working size (an image already small enough is
+hard-linked, not re-encoded), for SfM without enhancement on photos larger than its working size.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -24,6 +30,7 @@ import numpy as np
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
 from recon.frames import FrameRecord, atomic_write_bytes, atomic_write_text, image_name
+from recon.worksize import needs_resize, read_image, working_size
 
 MANIFEST = "enhance_manifest.json"
 
@@ -70,11 +77,11 @@ def enhance_image(image: np.ndarray, cfg: EnhanceConfig) -> np.ndarray:
     return out if alpha is None else np.concatenate([out, alpha], axis=2)
 
 
-def _settings(cfg: EnhanceConfig) -> dict:
+def _settings(cfg: EnhanceConfig, max_side_px: int, clahe: bool) -> dict:
     d = to_dict(cfg)
     for key in ("enabled", "num_threads"):
         d.pop(key)
-    return d
+    return {**d, "max_side_px": max_side_px, "clahe": clahe}
 
 
 def _read_manifest(path: Path, settings: dict) -> set[str]:
@@ -87,6 +94,20 @@ def _read_manifest(path: Path, settings: dict) -> set[str]:
     return set(doc.get("done", []))
 
 
+def _link(src: Path, dst: Path) -> None:
+    """`dst` as a hard link to `src` (a copy across file systems), replacing what was there."""
+    if not src.is_file():
+        raise InputFileError(f"{src}: missing or not an image OpenCV can read")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 def _encode(name: str, image: np.ndarray, cfg: EnhanceConfig) -> bytes:
     ext = Path(name).suffix.lower() or ".png"
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality] if ext in (".jpg", ".jpeg") else []
@@ -97,14 +118,20 @@ def _encode(name: str, image: np.ndarray, cfg: EnhanceConfig) -> bytes:
 
 
 def enhance_frames(
-    frames: Sequence[FrameRecord], image_root: Path, out_dir: Path, cfg: EnhanceConfig
+    frames: Sequence[FrameRecord],
+    image_root: Path,
+    out_dir: Path,
+    cfg: EnhanceConfig,
+    max_side_px: int = 0,
+    clahe: bool = True,
 ) -> EnhanceReport:
     """Write CLAHE copies of the frames' images (`image_root / frame.image_path`) to
-    `out_dir / image_name(frame)`; images already enhanced with the same settings are skipped."""
+    `out_dir / image_name(frame)`, no larger than `max_side_px` on their long side (0: original size;
+    `clahe` False: plain copies); images already written with the same settings are skipped."""
     image_root, out_dir = Path(image_root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = out_dir / MANIFEST
-    settings = _settings(cfg)
+    settings = _settings(cfg, max_side_px, clahe)
     done = _read_manifest(manifest, settings)
     if not done:
         # Other settings (or none recorded): forget the old list before writing anything new.
@@ -120,10 +147,12 @@ def enhance_frames(
     def work(item: tuple[FrameRecord, str]) -> str:
         f, name = item
         src = Path(f.image_path) if Path(f.image_path).is_absolute() else image_root / f.image_path
-        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputFileError(f"{src}: missing or not an image OpenCV can read")
-        atomic_write_bytes(out_dir / name, _encode(name, enhance_image(img, cfg), cfg))
+        resize = needs_resize(f.width, f.height, max_side_px)
+        if not clahe and not resize:
+            _link(src, out_dir / name)
+            return name
+        img = read_image(src, working_size(f.width, f.height, max_side_px) if resize else None)
+        atomic_write_bytes(out_dir / name, _encode(name, enhance_image(img, cfg) if clahe else img, cfg))
         return name
 
     written: list[str] = []

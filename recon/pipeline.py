@@ -44,6 +44,7 @@ from recon.keyframes import select_keyframes
 from recon.layout import STAGES, InputLog, RunLayout
 from recon.report import build_report
 from recon.sfm import run_sfm
+from recon.worksize import needs_resize
 
 STAGE_VERSION = 1  # bump to invalidate every stage of existing runs when stage semantics change
 
@@ -191,25 +192,37 @@ def _keyframes(layout: RunLayout) -> tuple[list[FrameRecord], list[FrameRecord]]
 
 
 def stage_enhance(ctx: _Context) -> dict[str, Any]:
-    """Keyframe images -> enhance/images/ (CLAHE copies), resumable image by image."""
+    """Keyframe images -> enhance/images/ (CLAHE copies at SfM's working size), resumable image by image.
+    Without CLAHE, plain copies at the working size when a keyframe is larger, else SfM reads images/."""
     _, keyframes = _keyframes(ctx.layout)
     cfg = ctx.cfg.enhance
-    if not cfg.enabled:
+    max_side = ctx.cfg.sfm.max_image_size_px
+    if not cfg.enabled and not any(needs_resize(f.width, f.height, max_side) for f in keyframes):
         shutil.rmtree(ctx.layout.enhanced_dir, ignore_errors=True)
-        return {"enabled": False, "written": 0, "skipped": 0}
+        return {"enabled": False, "written": 0, "skipped": 0, "sfm_images": "images"}
     written = skipped = 0
     batch = max(8, 4 * cfg.num_threads)
-    ctx.progress.begin("enhance", "CLAHE on keyframes", len(keyframes))
+    what = "CLAHE on keyframes" if cfg.enabled else "keyframes at the working size"
+    ctx.progress.begin("enhance", what, len(keyframes))
     try:
         for i in range(0, len(keyframes), batch):
             part = keyframes[i : i + batch]
-            rep = enhance_frames(part, ctx.layout.images_dir, ctx.layout.enhanced_dir, cfg)
+            rep = enhance_frames(
+                part, ctx.layout.images_dir, ctx.layout.enhanced_dir, cfg, max_side, clahe=cfg.enabled
+            )
             written += len(rep.written)
             skipped += len(rep.skipped)
             ctx.progress.advance(len(part))
     finally:
         ctx.progress.end()
-    return {"enabled": True, "written": written, "skipped": skipped, "keyframes": len(keyframes)}
+    return {
+        "enabled": cfg.enabled,
+        "written": written,
+        "skipped": skipped,
+        "keyframes": len(keyframes),
+        "max_image_size_px": max_side,
+        "sfm_images": str(ctx.layout.enhanced_dir.relative_to(ctx.layout.root)),
+    }
 
 
 def stage_sfm(ctx: _Context) -> dict[str, Any]:
@@ -220,7 +233,7 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     cfg = ctx.cfg.sfm
     if not has_priors:
         cfg = dataclasses.replace(cfg, use_prior_position=False, align_without_priors=False)
-    image_dir = layout.enhanced_dir if ctx.cfg.enhance.enabled else layout.images_dir
+    image_dir = layout.root / ctx.stage_report("enhance").get("sfm_images", "images")
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)
     layout.points_ply.unlink(missing_ok=True)
@@ -294,7 +307,7 @@ def stage_report(ctx: _Context) -> dict[str, Any]:
 _CHAIN: tuple[tuple[str, Callable[[_Context], dict[str, Any]], Callable[[ReconConfig], Any]], ...] = (
     ("ingest", stage_ingest, lambda c: c.ingest),
     ("keyframes", stage_keyframes, lambda c: (c.keyframes, c.keyframe_stride_without_poses)),
-    ("enhance", stage_enhance, lambda c: c.enhance),
+    ("enhance", stage_enhance, lambda c: (c.enhance, c.sfm.max_image_size_px)),
     ("sfm", stage_sfm, lambda c: (c.sfm, c.enhance.enabled)),
     ("dense", stage_dense, lambda c: c.dense),
     ("report", stage_report, lambda c: c.report),

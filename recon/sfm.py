@@ -30,6 +30,12 @@ A last prior-weighted global bundle adjustment (run to convergence) follows the 
 otherwise pull weakly constrained cameras by decimetres (measured on the sample: refined centre RMSE
 0.068 → 0.045 m, max 0.38 → 0.20 m, on the same incremental model).
 
+SfM works at a working size (`max_image_size_px`, recon.worksize): cameras, keypoints and every pixel
+tolerance are at the size of the images in `image_dir` (the enhance stage resamples larger keyframes), and
+the model is scaled back to the original image size before it is written, so sfm/model opens with the
+original photos and frames.csv gets intrinsics at the original size; `mean_reprojection_error_px` stays in
+working-size pixels (`mean_reprojection_error_original_px` beside it).
+
 Frames that the kept (largest) model does not register keep their prior pose with status
 "unregistered". Everything pycolmap-specific lives in recon/colmap.py; this module handles
 FrameRecords, configuration, artifacts and statistics.
@@ -59,6 +65,7 @@ from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
 from recon import colmap
 from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir, rotation_difference_deg
+from recon.worksize import image_size, working_size
 
 F64 = NDArray[np.float64]
 Georegistration = Literal["pose_priors", "sim3", "none"]
@@ -103,7 +110,14 @@ class SfmConfig:
     sift_first_octave: int = spec(
         -1, lo=-1, hi=1, doc="-1: upsample 2x first (COLMAP's default, small-scale features); 0: 4x less work"
     )
-    max_image_size_px: int = spec(0, lo=0, hi=20000, doc="downscale for SIFT above this size; 0: full size")
+    max_image_size_px: int = spec(
+        2000,
+        lo=0,
+        hi=100000,
+        doc="SfM's working size: images with a longer side are resampled to it (recon.enhance) and SIFT, "
+        "matching and bundle adjustment run there; sfm/model is scaled back to the original size. "
+        "0: full size",
+    )
     min_num_inliers: int = spec(15, lo=5, hi=1000, doc="verified inliers for an image pair to count")
     min_model_size: int = spec(5, lo=2, hi=100000)
     mapper: Literal["incremental", "prior_poses"] = spec(
@@ -194,7 +208,7 @@ class SfmResult:
 # --------------------------------------------------------------------------- inputs
 
 
-def _check_inputs(frames: Sequence[FrameRecord], image_dir: Path) -> list[str]:
+def _check_inputs(frames: Sequence[FrameRecord], image_dir: Path, max_side_px: int) -> list[str]:
     if not frames:
         raise InputFileError("sfm: no frames given")
     ids = [f.frame_id for f in frames]
@@ -210,6 +224,14 @@ def _check_inputs(frames: Sequence[FrameRecord], image_dir: Path) -> list[str]:
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
         raise InputFileError(f"{image_dir}: {len(missing)} keyframe image(s) missing, first {missing[0]!r}")
+    for f, name in zip(frames, names):
+        want, got = working_size(f.width, f.height, max_side_px), image_size(image_dir / name)
+        if got != want:
+            raise InputFileError(
+                f"{image_dir / name}: {got[0]}x{got[1]} px, SfM works at {want[0]}x{want[1]} for this "
+                f"{f.width}x{f.height} frame (sfm.max_image_size_px = {max_side_px}; the enhance stage "
+                "writes them)"
+            )
     return names
 
 
@@ -223,19 +245,22 @@ def _prior_covariance(frame: FrameRecord, cfg: SfmConfig) -> F64:
     return (v * w) @ v.T
 
 
-def _cameras(frames: Sequence[FrameRecord]) -> tuple[list[colmap.CameraSpec], list[int]]:
-    """One COLMAP camera per distinct calibration; frames without K get one self-calibrated camera per
-    agent and image size (each agent flies one physical camera)."""
+def _cameras(frames: Sequence[FrameRecord], max_side_px: int) -> tuple[list[colmap.CameraSpec], list[int]]:
+    """One COLMAP camera per distinct calibration, at the working size; frames without K get one
+    self-calibrated camera per agent and image size (each agent flies one physical camera)."""
     specs: list[colmap.CameraSpec] = []
     index: dict[Any, int] = {}
     per_frame = []
     for f in frames:
+        size = working_size(f.width, f.height, max_side_px)
         if f.K is None:
             key: Any = ("uncalibrated", f.agent, f.width, f.height)
-            make = lambda f=f: colmap.self_calibration_camera(f.width, f.height)  # noqa: E731
+            make = lambda size=size: colmap.self_calibration_camera(*size)  # noqa: E731
         else:
             key = ("calibrated", f.width, f.height, f.K.tobytes(), f.dist.tobytes())
-            make = lambda f=f: colmap.camera_from_opencv(f.K, f.dist, f.width, f.height)  # noqa: E731
+            make = lambda f=f, size=size: colmap.scale_camera(  # noqa: E731
+                colmap.camera_from_opencv(f.K, f.dist, f.width, f.height), *size
+            )
         if key not in index:
             index[key] = len(specs)
             specs.append(make())
@@ -355,7 +380,12 @@ def _map_from_prior_poses(
     error, then prior-weighted (robust) BA and strict re-triangulation alternate. The final BA of
     run_sfm follows. Frames the matches do not reach end with no observations (unregistered there)."""
     model = colmap.seed_from_poses(db_path, {n: f.world_from_cam_prior for f, n in zip(frames, names)})
-    focal_px = [float(f.K[0, 0]) for f in frames if f.K is not None]
+    # Pixel tolerances are at the working size, where the keypoints are.
+    focal_px = [
+        float(f.K[0, 0]) * working_size(f.width, f.height, cfg.max_image_size_px)[0] / f.width
+        for f in frames
+        if f.K is not None
+    ]
     loose_deg = cfg.prior_pose_angle_error_deg
     loose = colmap.TriangulationOptions(
         num_threads=cfg.num_threads,
@@ -395,7 +425,7 @@ def run_sfm(
     """Reconstruct the keyframes `frames` whose images are `image_dir / image_name(frame)`. COLMAP's
     log goes to `log_path` (appended). Reruns start from scratch in `work_dir`."""
     image_dir, work_dir = Path(image_dir), Path(work_dir)
-    names = _check_inputs(frames, image_dir)
+    names = _check_inputs(frames, image_dir, cfg.max_image_size_px)
     work_dir.mkdir(parents=True, exist_ok=True)
     db_path = work_dir / "database.db"
     # Wall time, and CPU time of the whole process (all threads): on a shared machine the CPU time
@@ -413,7 +443,7 @@ def run_sfm(
     centres = np.array([f.centre_prior_m for f in frames])
     covs = [_prior_covariance(f, cfg) for f in frames]
     sigmas = np.array([math.sqrt(float(np.trace(c)) / 3.0) for c in covs])
-    cam_specs, cam_index = _cameras(frames)
+    cam_specs, cam_index = _cameras(frames, cfg.max_image_size_px)
     images = [colmap.ImageSpec(n, ci, c, cov) for n, ci, c, cov in zip(names, cam_index, centres, covs)]
     pairing: dict[str, Any] = {"mode": cfg.pairing}
     # Triangulating at the prior poses needs the intrinsics too: self-calibrating cameras (a focal
@@ -434,7 +464,7 @@ def run_sfm(
                 cfg.num_threads,
                 cfg.sift_max_num_features,
                 cfg.sift_peak_threshold,
-                cfg.max_image_size_px,
+                0,  # the images are at the working size already
                 cfg.sift_first_octave,
             ),
         )
@@ -490,6 +520,7 @@ def run_sfm(
             timings.update(sub)  # the mapping's parts (inside "mapping")
             cpu.update(sub_cpu)
         georeg: Georegistration = "none"
+        reprojection_error_px = float("nan")
         alignment: dict[str, Any] | None = None
         final_ba: dict[str, Any] | None = None
         few_observations = 0
@@ -516,6 +547,10 @@ def run_sfm(
                     georeg = "sim3"
                     alignment = {"scale": sim.scale, "translation_m": sim.translation.tolist()}
                 t = lap("align", t)
+            # Everything after this line sees the model at the original image size (cameras, keypoints;
+            # poses and points do not change); the statistics keep the working size's pixels.
+            reprojection_error_px = model.mean_reprojection_error_px
+            model.rescale_images({n: (f.width, f.height) for f, n in zip(frames, names)})
             model_dir, ply = _write_model(model, work_dir, cfg.write_text_model)
             t = lap("write", t)
         else:
@@ -567,7 +602,9 @@ def run_sfm(
             {n for m in models[1:] for n in m.world_from_cam()} - set(posed)
         ),
         "points": model.num_points if model else 0,
-        "mean_reprojection_error_px": model.mean_reprojection_error_px if model else float("nan"),
+        "mean_reprojection_error_px": reprojection_error_px,  # at the working size
+        "mean_reprojection_error_original_px": model.mean_reprojection_error_px if model else float("nan"),
+        "max_image_size_px": cfg.max_image_size_px,
         "mean_track_length": model.mean_track_length if model else float("nan"),
         "refined_minus_prior": {"position_m": _summary(d_pos), "rotation_deg": _summary(d_rot)},
         "timings_s": timings,

@@ -1,0 +1,237 @@
+"""Memory and time of `recon run` on a photo set at the working resolution, against the same photos at full
+size, measured in the same invocation.
+
+Usage:
+    python bench/bench_worksize.py PHOTO_DIR [--work /tmp/bench-worksize] [--skip-full] [--json out.json]
+    python bench/bench_worksize.py --generate DIR --count 100 --megapixels 20 [--seed 0]
+
+PHOTO_DIR holds JPEG photos without poses or calibration (e.g. a public photo set; never commit one). They
+are packed, bytes unchanged and in name order, into a pose-less MCAP log (one camera, one photo per second,
+Foxglove CompressedImage), which `recon run` reads like any log without poses: every photo is a keyframe,
+SfM self-calibrates and runs without priors, the model is not metric.
+
+Each configuration runs as its own `recon run` process: the default configuration (the working size of
+configs/recon.toml) and, unless --skip-full, the full size (`sfm.max_image_size_px = 0`,
+`dense.max_image_size_px = 0`). For each: wall time, CPU seconds of the process and its workers
+(getrusage of the finished children), the peak memory of the process tree (psutil, RSS of the process and
+its descendants summed, sampled every 0.2 s), and the products from the run's report. The terminal output
+(stdout + stderr) of each run is checked for COLMAP's glog lines (`I1222 …`): there should be none.
+
+--generate writes COUNT synthetic photos of ~MEGAPIXELS to DIR for the memory check at camera sizes
+without shipping a data set: a textured turbine scene (flightsim.scene) rendered along a circle at 7 m
+standoff, 4:3, 10° apart, 0.6 m height steps, with the flightsim camera's sensor model and JPEG.
+
+Wall times on the shared 2-core machines swing with the load: read CPU seconds and the ratios of the rows
+measured in the same invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import resource
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+GLOG_LINE = re.compile(r"^[IWEF]\d{4,8} \d\d:\d\d:\d\d", re.MULTILINE)
+FULL_SIZE_TOML = """
+[sfm]
+max_image_size_px = 0
+
+[dense]
+max_image_size_px = 0
+"""
+
+
+def pack_photos(photo_dir: Path, log: Path) -> int:
+    """The JPEGs of `photo_dir` (name order) as a pose-less MCAP log with one camera; returns the count."""
+    from aerial_common import logcontract as lc
+    from flightsim.logwriter import McapLogWriter
+
+    photos = sorted(p for p in photo_dir.iterdir() if p.suffix.lower() in (".jpg", ".jpeg"))
+    if not photos:
+        raise SystemExit(f"error: {photo_dir}: no .jpg / .jpeg photos")
+    site = lc.SiteInfo(anchors_m={}, mission=photo_dir.name, simulator="bench_worksize (photos)")
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with McapLogWriter(log, site=site, agents=["camera"], ground_truth=False, compression=None) as w:
+        for k, p in enumerate(photos):
+            w.image("camera", float(k), p.read_bytes())
+    return len(photos)
+
+
+class TreePeak:
+    """Peak summed RSS of a process and its descendants, sampled in a thread (psutil)."""
+
+    def __init__(self, pid: int, period_s: float = 0.2) -> None:
+        import psutil  # installed in the venv, not a declared dependency
+
+        self._proc = psutil.Process(pid)
+        self._psutil = psutil
+        self.period_s = period_s
+        self.peak_bytes = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _sample(self) -> int:
+        total = 0
+        try:
+            procs = [self._proc, *self._proc.children(recursive=True)]
+        except self._psutil.NoSuchProcess:
+            return 0
+        for p in procs:
+            try:
+                total += p.memory_info().rss
+            except (self._psutil.NoSuchProcess, self._psutil.AccessDenied):
+                pass
+        return total
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak_bytes = max(self.peak_bytes, self._sample())
+            self._stop.wait(self.period_s)
+
+    def __enter__(self) -> TreePeak:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def run_recon(log: Path, out: Path, config: Path | None) -> dict[str, Any]:
+    """`recon run LOG -o OUT` in its own process: wall, CPU (its own and its workers'), peak tree RSS."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "recon.cli", "run", str(log), "-o", str(out)]
+    if config is not None:
+        cmd += ["--config", str(config)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    with TreePeak(proc.pid) as peak:
+        stdout, stderr = proc.communicate()
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise SystemExit(f"error: recon run failed ({proc.returncode}):\n{stderr[-3000:]}")
+    report = json.loads((out / "report" / "report.json").read_text())
+    dense = report.get("dense") or {}
+    sfm = json.loads((out / "sfm" / "report.json").read_text())
+    return {
+        "wall_s": wall,
+        "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+        "peak_tree_rss_mib": peak.peak_bytes / 2**20,
+        "glog_lines_on_terminal": len(GLOG_LINE.findall(stdout + stderr)),
+        "stage_s": {k: round(v, 1) for k, v in (report.get("timings_s") or {}).items()},
+        "keyframes": report.get("keyframes"),
+        "registered": report.get("registered"),
+        "points": report.get("points"),
+        "mean_reprojection_error_px": report.get("mean_reprojection_error_px"),
+        "cameras": sfm.get("cameras"),
+        "depth_maps": (dense.get("depth_maps") or {}).get("written"),
+        "fused_points": dense.get("fused_points"),
+        "mesh_faces": dense.get("mesh_faces"),
+        "seconds_per_depth_map": (dense.get("seconds_per_depth_map") or {}).get("median"),
+    }
+
+
+def generate(out_dir: Path, count: int, megapixels: float, seed: int) -> None:
+    """COUNT rendered photos of ~MEGAPIXELS (4:3) around a textured turbine (see the module docstring)."""
+    import cv2
+
+    from aerial_common.frames import look_at
+    from flightsim.camera import Camera, CameraConfig
+    from flightsim.scene import SceneConfig, build_scene
+    from flightsim.structure import StructureConfig, build_turbine
+
+    width = int(round(np.sqrt(megapixels * 1e6 * 4.0 / 3.0) / 8.0) * 8)
+    height = width * 3 // 4
+    structure = build_turbine(StructureConfig())
+    scene = build_scene(structure, SceneConfig(preset="textured"), np.random.default_rng(seed))
+    camera = Camera(scene, CameraConfig(width=width, height=height), np.random.default_rng(seed))
+    axis = np.array([*structure.axis_xy_m, 0.0])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for k in range(count):
+        a = np.radians(10.0 * k)
+        z = 4.0 + 0.6 * (k // 36) + 0.02 * k
+        eye = axis + np.array([7.0 * np.cos(a), 7.0 * np.sin(a), z])
+        pose = look_at(eye, axis + np.array([0.0, 0.0, z]))
+        rgb = camera.render(pose)
+        cv2.imwrite(str(out_dir / f"img_{k:04d}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                    [cv2.IMWRITE_JPEG_QUALITY, 90])  # fmt: skip
+        print(f"  {k + 1}/{count} {width}x{height} {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def _row(name: str, values: list[Any], fmt: str) -> str:
+    cells = [("-" if v is None else fmt.format(v)).rjust(12) for v in values]
+    return f"{name:<34}" + "".join(cells)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("photos", type=Path, nargs="?")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench-worksize"))
+    ap.add_argument("--skip-full", action="store_true", help="only the working size")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--generate", type=Path, help="write synthetic photos to this folder and stop")
+    ap.add_argument("--count", type=int, default=100)
+    ap.add_argument("--megapixels", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if args.generate is not None:
+        generate(args.generate, args.count, args.megapixels, args.seed)
+        return
+    if args.photos is None:
+        ap.error("PHOTO_DIR is needed (or --generate)")
+    os.nice(10)
+    work: Path = args.work
+    log = work / "photos.mcap"
+    n = pack_photos(args.photos, log)
+    full_cfg = work / "full-size.toml"
+    full_cfg.write_text(FULL_SIZE_TOML)
+    configs: list[tuple[str, Path | None]] = [("working size", None)]
+    if not args.skip_full:
+        configs.append(("full size", full_cfg))
+    results = {}
+    for name, cfg in configs:
+        print(f"running {name} …", flush=True)
+        results[name] = run_recon(log, work / name.replace(" ", "-"), cfg)
+    names = list(results)
+    rows = [results[k] for k in names]
+    print(f"\n{n} photos from {args.photos} (machine shared: compare CPU seconds and ratios)")
+    print(f"{'':<34}" + "".join(k.rjust(12) for k in names))
+    cams = [r["cameras"][0] if r["cameras"] else {} for r in rows]
+    print(_row("SfM camera (working) px", [f"{c.get('width')}x{c.get('height')}" for c in cams], "{}"))
+    print(_row("registered / keyframes", [f"{r['registered']}/{r['keyframes']}" for r in rows], "{}"))
+    print(_row("sparse points", [r["points"] for r in rows], "{:d}"))
+    print(_row("mean reprojection error px", [r["mean_reprojection_error_px"] for r in rows], "{:.3f}"))
+    print(_row("depth maps", [r["depth_maps"] for r in rows], "{:d}"))
+    print(_row("s per depth map (median)", [r["seconds_per_depth_map"] for r in rows], "{:.2f}"))
+    print(_row("fused points", [r["fused_points"] for r in rows], "{:d}"))
+    print(_row("mesh faces", [r["mesh_faces"] for r in rows], "{:d}"))
+    print(_row("wall s", [r["wall_s"] for r in rows], "{:.1f}"))
+    print(_row("CPU s (process + workers)", [r["cpu_s"] for r in rows], "{:.1f}"))
+    print(_row("peak memory, process tree MiB", [r["peak_tree_rss_mib"] for r in rows], "{:.0f}"))
+    print(_row("glog lines on the terminal", [r["glog_lines_on_terminal"] for r in rows], "{:d}"))
+    for k, r in zip(names, rows):
+        print(f"  {k}: stage wall s {r['stage_s']}")
+    if args.json:
+        args.json.write_text(json.dumps({"photos": str(args.photos), "n": n, "runs": results}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
