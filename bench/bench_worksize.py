@@ -4,6 +4,7 @@ size, measured in the same invocation.
 Usage:
     python bench/bench_worksize.py PHOTO_DIR [--work /tmp/bench-worksize] [--skip-full] [--json out.json]
     python bench/bench_worksize.py --generate DIR --count 100 --megapixels 20 [--seed 0]
+    python bench/bench_worksize.py --log DIR/mission.mcap [--config cfg.toml] [--skip-full]
 
 PHOTO_DIR holds JPEG photos without poses or calibration (e.g. a public photo set; never commit one). They
 are packed, bytes unchanged and in name order, into a pose-less MCAP log (one camera, one photo per second,
@@ -17,9 +18,11 @@ configs/recon.toml) and, unless --skip-full, the full size (`sfm.max_image_size_
 its descendants summed, sampled every 0.2 s), and the products from the run's report. The terminal output
 (stdout + stderr) of each run is checked for COLMAP's glog lines (`I1222 …`): there should be none.
 
---generate writes COUNT synthetic photos of ~MEGAPIXELS to DIR for the memory check at camera sizes
-without shipping a data set: a textured turbine scene (flightsim.scene) rendered along a circle at 7 m
-standoff, 4:3, 10° apart, 0.6 m height steps, with the flightsim camera's sensor model and JPEG.
+--generate writes COUNT synthetic photos of ~MEGAPIXELS (3:2) to DIR/photos and a log of them with their
+poses and calibration to DIR/mission.mcap, for the memory check at camera sizes without shipping a data
+set: the textured turbine scene (flightsim.scene) photographed along a climbing orbit of the tower at 7 m
+standoff, 10° and 0.5 m apart (rendered at a quarter of the size and upsampled, see `generate`), JPEG
+quality 90.
 
 Wall times on the shared 2-core machines swing with the load: read CPU seconds and the ratios of the rows
 measured in the same invocation.
@@ -148,32 +151,64 @@ def run_recon(log: Path, out: Path, config: Path | None) -> dict[str, Any]:
     }
 
 
-def generate(out_dir: Path, count: int, megapixels: float, seed: int) -> None:
-    """COUNT rendered photos of ~MEGAPIXELS (4:3) around a textured turbine (see the module docstring)."""
+def generate(out_dir: Path, count: int, megapixels: float, seed: int) -> Path:
+    """COUNT photos of ~MEGAPIXELS (3:2) of the textured turbine tower and a log of them with poses and
+    calibration (see the module docstring); returns the log's path."""
+    import math
+
     import cv2
 
-    from aerial_common.frames import look_at
+    from aerial_common.frames import RigidTransform, look_at
     from flightsim.camera import Camera, CameraConfig
     from flightsim.scene import SceneConfig, build_scene
     from flightsim.structure import StructureConfig, build_turbine
+    from tests.test_ingest import EXTRINSIC, write_mission_log
 
-    width = int(round(np.sqrt(megapixels * 1e6 * 4.0 / 3.0) / 8.0) * 8)
-    height = width * 3 // 4
+    width = int(round(math.sqrt(megapixels * 1e6 * 1.5) / 32.0)) * 32
+    height = int(round(width / 1.5 / 32.0)) * 32
+    rng = np.random.default_rng(seed)
     structure = build_turbine(StructureConfig())
-    scene = build_scene(structure, SceneConfig(preset="textured"), np.random.default_rng(seed))
-    camera = Camera(scene, CameraConfig(width=width, height=height), np.random.default_rng(seed))
+    scene = build_scene(structure, SceneConfig(preset="textured"), rng)
+    # A 20 MP inspection camera's field of view (1" sensor, 8.8 mm lens: ~62° x 44°), rendered at a
+    # quarter of the size and upsampled 4x (bicubic): the files, their decoding and every buffer sized
+    # by the camera are those of the full size; the detail is that of the quarter.
+    small = Camera(CameraConfig(width=width // 4, height=height // 4, vfov_deg=44.0, motion_blur=False))
+    f = 4.0 * small.K[0, 0]
+    K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
     axis = np.array([*structure.axis_xy_m, 0.0])
-    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def world_from_cam(s: float) -> np.ndarray:
+        z = 8.0 + 0.5 * s
+        r = float(structure.tower_radius_at(z)) + 7.0
+        a = math.radians(10.0 * s)
+        eye = axis + np.array([r * math.cos(a), r * math.sin(a), z])
+        return look_at(eye, axis + np.array([0.0, 0.0, z])).matrix()
+
+    photos = out_dir / "photos"
+    photos.mkdir(parents=True, exist_ok=True)
+    jpegs = []
     t0 = time.perf_counter()
     for k in range(count):
-        a = np.radians(10.0 * k)
-        z = 4.0 + 0.6 * (k // 36) + 0.02 * k
-        eye = axis + np.array([7.0 * np.cos(a), 7.0 * np.sin(a), z])
-        pose = look_at(eye, axis + np.array([0.0, 0.0, z]))
-        rgb = camera.render(pose)
-        cv2.imwrite(str(out_dir / f"img_{k:04d}.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                    [cv2.IMWRITE_JPEG_QUALITY, 90])  # fmt: skip
+        pose = RigidTransform.from_matrix(world_from_cam(float(k)))
+        rgb = small.render(scene, pose, rng=rng).image_rgb
+        big = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), (width, height), interpolation=cv2.INTER_CUBIC)
+        ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        (photos / f"img_{k:04d}.jpg").write_bytes(buf.tobytes())
+        jpegs.append(buf.tobytes())
         print(f"  {k + 1}/{count} {width}x{height} {time.perf_counter() - t0:.0f} s", flush=True)
+
+    body_from_cam_inv = EXTRINSIC.inverse().matrix()
+
+    def body(_agent: int, t: float) -> tuple[np.ndarray, np.ndarray]:
+        m = world_from_cam(t - 0.5) @ body_from_cam_inv  # image k is logged at t = k + 0.5
+        return m[:3, 3], m[:3, :3]
+
+    log = out_dir / "mission.mcap"
+    write_mission_log(
+        log, agents=("agent1",), duration_s=float(count), image_dt_s=1.0, pose_dt_s=0.1,
+        jpegs={"agent1": jpegs}, pose_of=body, truth=False, camera=(K, np.zeros(5), width, height),
+    )  # fmt: skip
+    return log
 
 
 def _row(name: str, values: list[Any], fmt: str) -> str:
@@ -184,6 +219,8 @@ def _row(name: str, values: list[Any], fmt: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("photos", type=Path, nargs="?")
+    ap.add_argument("--log", type=Path, help="run on this log instead of packing PHOTO_DIR")
+    ap.add_argument("--config", type=Path, help="a recon configuration for both runs")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench-worksize"))
     ap.add_argument("--skip-full", action="store_true", help="only the working size")
     ap.add_argument("--json", type=Path)
@@ -193,17 +230,22 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     if args.generate is not None:
-        generate(args.generate, args.count, args.megapixels, args.seed)
+        print(f"wrote {generate(args.generate, args.count, args.megapixels, args.seed)}")
         return
-    if args.photos is None:
-        ap.error("PHOTO_DIR is needed (or --generate)")
+    if args.photos is None and args.log is None:
+        ap.error("PHOTO_DIR or --log is needed (or --generate)")
     os.nice(10)
     work: Path = args.work
-    log = work / "photos.mcap"
-    n = pack_photos(args.photos, log)
+    work.mkdir(parents=True, exist_ok=True)
+    if args.log is not None:
+        log, n = args.log, None
+    else:
+        log = work / "photos.mcap"
+        n = pack_photos(args.photos, log)
     full_cfg = work / "full-size.toml"
-    full_cfg.write_text(FULL_SIZE_TOML)
-    configs: list[tuple[str, Path | None]] = [("working size", None)]
+    base = f"extends = {json.dumps(str(args.config.resolve()))}\n" if args.config else ""
+    full_cfg.write_text(base + FULL_SIZE_TOML)
+    configs: list[tuple[str, Path | None]] = [("working size", args.config)]
     if not args.skip_full:
         configs.append(("full size", full_cfg))
     results = {}
@@ -212,7 +254,8 @@ def main() -> None:
         results[name] = run_recon(log, work / name.replace(" ", "-"), cfg)
     names = list(results)
     rows = [results[k] for k in names]
-    print(f"\n{n} photos from {args.photos} (machine shared: compare CPU seconds and ratios)")
+    what = f"{n} photos from {args.photos}" if n is not None else str(log)
+    print(f"\n{what} (machine shared: compare CPU seconds and ratios)")
     print(f"{'':<34}" + "".join(k.rjust(12) for k in names))
     cams = [r["cameras"][0] if r["cameras"] else {} for r in rows]
     print(_row("SfM camera (working) px", [f"{c.get('width')}x{c.get('height')}" for c in cams], "{}"))
@@ -230,7 +273,7 @@ def main() -> None:
     for k, r in zip(names, rows):
         print(f"  {k}: stage wall s {r['stage_s']}")
     if args.json:
-        args.json.write_text(json.dumps({"photos": str(args.photos), "n": n, "runs": results}, indent=2))
+        args.json.write_text(json.dumps({"input": what, "runs": results}, indent=2))
 
 
 if __name__ == "__main__":
