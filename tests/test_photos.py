@@ -18,7 +18,7 @@ from aerial_common.geodesy import site_to_wgs84
 from aerial_common.run.frame_geo import georeference
 from aerial_common.run.frames import read_frames_csv
 from aerial_common.run.layout import RunLayout
-from recon.cli import app
+from recon.cli import EXIT_STAGE_FAILED, app
 from recon.ingest import IngestConfig, ingest
 from recon.photos import gimbal_angles, read_photo, world_from_cam_gimbal
 from tests.photo_fixture import dji_xmp, write_photo
@@ -174,7 +174,8 @@ def test_empty_folder_and_no_gps_at_all(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
-    """The whole chain on a tiny folder of noise photos: SfM finds nothing, every stage still completes, the
+    """The whole chain on a tiny folder of noise photos: SfM finds nothing (the run says so in its verdict and
+    exit code), every stage still completes, the
     run is georeferenced, frames.csv carries the WGS84 and source columns, and a rerun resumes."""
     folder, enu = _folder(tmp_path, n=6)
     cfg = tmp_path / "fast.toml"
@@ -182,7 +183,9 @@ def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
     runner = CliRunner()
     r = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == EXIT_STAGE_FAILED and "sfm: failed: 0 of 6 keyframes registered" in r.output, (
+        r.output
+    )
     layout = RunLayout(out)
     rep = layout.read_stage_report("ingest")
     assert rep["input"] == "photos" and rep["has_priors"] and rep["frames"] == 6
@@ -193,4 +196,6 @@ def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
     truth = site_to_wgs84(enu, lc.Georeference(*ORIGIN, 90.0))
     np.testing.assert_allclose([float(r["lat_deg"]) for r in rows], truth[:, 0], atol=1e-7)
     r2 = runner.invoke(app, ["run", str(folder), "-o", str(out), "--config", str(cfg)])
-    assert r2.exit_code == 0 and layout.read_stage_report("ingest")["seconds"] == rep["seconds"]
+    assert (
+        r2.exit_code == EXIT_STAGE_FAILED and layout.read_stage_report("ingest")["seconds"] == rep["seconds"]
+    )
