@@ -14,9 +14,10 @@ SfM self-calibrates and runs without priors, the model is not metric.
 Each configuration runs as its own `recon run` process: the default configuration (the working size of
 configs/recon.toml) and, unless --skip-full, the full size (`sfm.max_image_size_px = 0`,
 `dense.max_image_size_px = 0`). For each: wall time, CPU seconds of the process and its workers
-(getrusage of the finished children), the peak memory of the process tree (psutil, RSS of the process and
-its descendants summed, sampled every 0.2 s), and the products from the run's report. The terminal output
-(stdout + stderr) of each run is checked for COLMAP's glog lines (`I1222 …`): there should be none.
+(getrusage of the finished children), the peak memory of the process tree (bench_dense's sampler: RSS of
+the recon process and its workers summed, sampled every 0.2 s), and the products from the run's report.
+The terminal output (stdout + stderr) of each run is checked for COLMAP's glog lines (`I20261222 …`):
+there should be none.
 
 --generate writes COUNT synthetic photos of ~MEGAPIXELS (3:2) to DIR/photos and a log of them with their
 poses and calibration to DIR/mission.mcap, for the memory check at camera sizes without shipping a data
@@ -31,6 +32,7 @@ measured in the same invocation.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import re
@@ -38,7 +40,6 @@ import resource
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -74,44 +75,13 @@ def pack_photos(photo_dir: Path, log: Path) -> int:
     return len(photos)
 
 
-class TreePeak:
-    """Peak summed RSS of a process and its descendants, sampled in a thread (psutil)."""
-
-    def __init__(self, pid: int, period_s: float = 0.2) -> None:
-        import psutil  # installed in the venv, not a declared dependency
-
-        self._proc = psutil.Process(pid)
-        self._psutil = psutil
-        self.period_s = period_s
-        self.peak_bytes = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _sample(self) -> int:
-        total = 0
-        try:
-            procs = [self._proc, *self._proc.children(recursive=True)]
-        except self._psutil.NoSuchProcess:
-            return 0
-        for p in procs:
-            try:
-                total += p.memory_info().rss
-            except (self._psutil.NoSuchProcess, self._psutil.AccessDenied):
-                pass
-        return total
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.peak_bytes = max(self.peak_bytes, self._sample())
-            self._stop.wait(self.period_s)
-
-    def __enter__(self) -> TreePeak:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
+def _peak_memory() -> type:
+    """bench_dense's sampler of this process tree's summed RSS (the recon process is a child of this one)."""
+    spec = importlib.util.spec_from_file_location("bench_dense", Path(__file__).with_name("bench_dense.py"))
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.PeakMemory
 
 
 def run_recon(log: Path, out: Path, config: Path | None) -> dict[str, Any]:
@@ -121,10 +91,13 @@ def run_recon(log: Path, out: Path, config: Path | None) -> dict[str, Any]:
     if config is not None:
         cmd += ["--config", str(config)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    import psutil  # installed in the venv, not a declared dependency
+
+    own = psutil.Process().memory_info().rss  # this (idle) process is in the sampled tree: subtracted
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    with TreePeak(proc.pid) as peak:
+    with _peak_memory()(period_s=0.2) as peak:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         stdout, stderr = proc.communicate()
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -136,7 +109,7 @@ def run_recon(log: Path, out: Path, config: Path | None) -> dict[str, Any]:
     return {
         "wall_s": wall,
         "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
-        "peak_tree_rss_mib": peak.peak_bytes / 2**20,
+        "peak_tree_rss_mib": (peak.peak_bytes - own) / 2**20,
         "glog_lines_on_terminal": len(GLOG_LINE.findall(stdout + stderr)),
         "stage_s": {k: round(v, 1) for k, v in (report.get("timings_s") or {}).items()},
         "keyframes": report.get("keyframes"),

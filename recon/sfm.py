@@ -111,7 +111,7 @@ class SfmConfig:
         -1, lo=-1, hi=1, doc="-1: upsample 2x first (COLMAP's default, small-scale features); 0: 4x less work"
     )
     max_image_size_px: int = spec(
-        2000,
+        1600,
         lo=0,
         hi=100000,
         doc="SfM's working size: images with a longer side are resampled to it (recon.enhance) and SIFT, "
