@@ -82,6 +82,7 @@ def test_same_seed_same_flight_other_seed_differs(tiny_mission):
     assert not np.array_equal(a["estimate"], c["estimate"])
 
 
+@pytest.mark.slow  # a whole flight rendered and logged
 def test_fly_writes_a_log_that_reads_back(tmp_path, tiny_mission):
     from tests.fixtures.logcheck import check_log
 
@@ -129,6 +130,7 @@ def test_every_defect_of_the_sample_is_seen_by_two_frames(sample_log):
     assert min(views.values()) >= 2, views
 
 
+@pytest.mark.slow  # two whole flights rendered and logged
 def test_fly_log_is_byte_identical_for_a_seed(tmp_path):
     import hashlib
 

@@ -100,6 +100,7 @@ def _true_defect_waypoints(cfg_path: Path, count: int) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------ the flight
+@pytest.mark.slow  # a whole revisit flight rendered and logged
 def test_revisit_flight_holds_on_the_waypoints_and_its_frames_see_the_defects(tmp_path):
     from flightsim.sensors.camera import Camera
     from tests.fixtures.logcheck import check_log, read_messages
