@@ -229,6 +229,9 @@ def info(
             smoother if s.pose_topic else "", s.truth_topic or "",
         )  # fmt: skip
     con.print(agents)
+    for agent, sem in d.pose_semantics.items():
+        check = "" if sem.describes == "camera" else "; SfM checks the mount against the images"
+        con.print(f"{agent}: {sem.describe()}{check}")
 
 
 @app.command("eval")

@@ -55,6 +55,8 @@ __all__ = [
     "database_counts",
     "keypoint_counts",
     "read_features",
+    "relative_poses",
+    "RelativePose",
     "incremental_map",
     "seed_from_poses",
     "read_model",
@@ -218,6 +220,38 @@ def database_counts(db_path: Path) -> dict[str, int]:
         }
 
 
+@dataclass(frozen=True)
+class RelativePose:
+    """A verified pair's relative pose from its essential matrix: `cam2_from_cam1` rotation and the unit
+    direction of its translation (camera 1's centre seen from camera 2, in camera 2's axes)."""
+
+    name1: str
+    name2: str
+    rotation: F64  # 3x3, cam2_from_cam1
+    direction: F64  # (3,), unit
+    num_inliers: int
+
+
+def relative_poses(db_path: Path) -> list[RelativePose]:
+    """The relative poses of the calibrated (essential-matrix) verified pairs of the database; pairs
+    without one (planar, panoramic, degenerate, uncalibrated) are left out."""
+    out = []
+    with pycolmap.Database.open(Path(db_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geometries):
+            if g.config != pycolmap.TwoViewGeometryConfiguration.CALIBRATED or len(g.inlier_matches) == 0:
+                continue
+            t = np.asarray(g.cam2_from_cam1.translation, dtype=float)
+            n = float(np.linalg.norm(t))
+            if not np.isfinite(n) or n < 1e-12:
+                continue
+            i1, i2 = pycolmap.pair_id_to_image_pair(int(pid))
+            r = np.asarray(g.cam2_from_cam1.rotation.matrix(), dtype=float)
+            out.append(RelativePose(names[i1], names[i2], r, t / n, len(g.inlier_matches)))
+    return out
+
+
 def read_features(db_path: Path, name: str) -> tuple[F64, NDArray[np.uint8]]:
     """Keypoints (N, 6: x, y in COLMAP pixels and the affine frame a11 a12 a21 a22) and descriptors
     (N, 128 bytes) of the named image."""
@@ -344,6 +378,9 @@ def _matching(num_threads: int) -> pycolmap.FeatureMatchingOptions:
 def _verification(min_num_inliers: int) -> pycolmap.TwoViewGeometryOptions:
     vo = pycolmap.TwoViewGeometryOptions()
     vo.min_num_inliers = min_num_inliers
+    # The relative pose of each verified pair (decomposed E, cheirality-checked): the images' own
+    # measurement of the camera rotations, against which recon.mount checks the logged mount.
+    vo.compute_relative_pose = True
     return vo
 
 

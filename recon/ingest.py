@@ -39,11 +39,13 @@ from numpy.typing import NDArray
 from aerial_common import logcontract as lc
 from aerial_common.config import spec
 from aerial_common.errors import InputFileError
-from aerial_common.frames import RigidTransform, body_from_cam
+from aerial_common.frames import body_from_cam
+from recon import frame_tree
 from recon import mcap_reader as mr
+from recon.frame_tree import PoseSemantics, TransformTree
 from recon.frames import FrameRecord, atomic_write_bytes, replace_dir, write_frames_json
 from recon.layout import InputLog, RunLayout
-from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
+from recon.poses import PoseTrack, camera_centre_covariance
 from recon.smoother import (
     Blocker,
     ImuSeries,
@@ -53,7 +55,7 @@ from recon.smoother import (
     smooth_trajectory,
     structure_blocker_from_ply,
 )
-from recon.sources import AgentSource, plan_sources, static_topics, topic_list
+from recon.sources import AgentSource, dynamic_tf_topics, plan_sources, static_topics, topic_list
 from recon.stored_images import StoredImage, store_image
 from recon.trajectories import AgentTrajectory, trajectories_doc
 
@@ -177,6 +179,8 @@ class _AgentData:
     imu: list[mr.ImuMsg] = field(default_factory=list)
     ranges: list[mr.RangeMsg] = field(default_factory=list)
     smoothed: PoseTrack | None = None  # the smoother's whole flight, when it ran
+    px4: bool = False  # the poses were PX4 NED/FRD (converted to ENU/FLU on reading)
+    semantics: PoseSemantics | None = None
 
 
 def _resolve_agent_names(
@@ -224,19 +228,23 @@ def ingest(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     agents: list[_AgentData] = []
-    extrinsics: dict[str, tuple[RigidTransform, str]] = {}
+    extrinsics: dict[str, tuple[Extrinsic, str]] = {}
     log_reports = []
     structure: bytes | None = None
     defects: list[dict[str, Any]] = []
     for path, index, plan in zip(paths, indexes, plans):
         data = {s.image_topic: _AgentData(s) for s in plan}
         statics: list[mr.TransformMsg] = []
-        rep, ply, dfs = _read_log(path, index, plan, data, statics, tmp, cfg, advance, warn)
+        dynamics: list[mr.TransformMsg] = []
+        rep, ply, dfs = _read_log(path, index, plan, data, (statics, dynamics), tmp, cfg, advance, warn)
         log_reports.append(rep)
         structure = structure or ply
         defects = defects or dfs
-        tree = StaticTree(statics)
+        tree = TransformTree(statics, dynamics)
         for ad in data.values():
+            if ad.poses and frame_tree.is_px4(ad.poses[0]):
+                ad.px4 = True
+                ad.poses = frame_tree.to_enu_flu(ad.poses)
             extrinsics[ad.source.agent] = _extrinsic(ad, tree, cfg, warn)
         agents.extend(data.values())
 
@@ -260,6 +268,8 @@ def ingest(
         rep: dict[str, Any] = {**s.to_dict(), "images_read": len(ad.images) + ad.undecodable}
         rep["undecodable"] = ad.undecodable
         rep["extrinsic_source"] = ext_src
+        if ad.semantics is not None:
+            rep["pose_semantics"] = ad.semantics.describe()
         if ad.undecodable:
             warn(
                 f"{s.log}: {s.image_topic}: {ad.undecodable} of {rep['images_read']} images undecodable, "
@@ -381,7 +391,7 @@ def _read_log(
     index: mr.LogIndex,
     plan: list[AgentSource],
     data: dict[str, _AgentData],
-    statics: list[mr.TransformMsg],
+    transforms: tuple[list[mr.TransformMsg], list[mr.TransformMsg]],
     tmp: Path,
     cfg: IngestConfig,
     advance: Advance,
@@ -406,8 +416,11 @@ def _read_log(
         if cfg.smoother.enabled and s.imu_topic and s.range_topic:
             by_imu[s.imu_topic].append(ad)
             by_range[s.range_topic].append(ad)
+    statics, dynamics = transforms
     stat_topics = set(static_topics(index))
-    topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | set(by_path) | stat_topics
+    dyn_topics = set(dynamic_tf_topics(index)) - set(by_pose)
+    topics = set(data) | set(by_calib) | set(by_pose) | set(by_truth) | set(by_path)
+    topics |= stat_topics | dyn_topics
     topics |= set(by_imu) | set(by_range)
     counters = dict.fromkeys(data, 0)
     bad_other: dict[str, int] = defaultdict(int)
@@ -435,6 +448,8 @@ def _read_log(
                 continue
             if isinstance(m, mr.TransformMsg) and m.topic in stat_topics:
                 statics.append(m)
+            elif isinstance(m, mr.TransformMsg) and m.topic in dyn_topics:
+                dynamics.append(m)
             if isinstance(m, mr.CalibrationMsg):
                 for ad in by_calib.get(m.topic, ()):
                     ad.calibrations.append(m)
@@ -489,30 +504,48 @@ def _read_log(
     return report, ply, dfs
 
 
+Extrinsic = Callable[[NDArray[np.int64]], F64]  # image stamps (ns) -> body_from_cam (N, 4, 4)
+
+
 def _extrinsic(
-    ad: _AgentData, tree: StaticTree, cfg: IngestConfig, warn: Callable[[str], None]
-) -> tuple[RigidTransform, str]:
-    """body_from_cam of one agent's camera and where it came from."""
+    ad: _AgentData, tree: TransformTree, cfg: IngestConfig, warn: Callable[[str], None]
+) -> tuple[Extrinsic, str]:
+    """body_from_cam of one agent's camera as a function of the image stamps, and where it came from
+    (recon.frame_tree: the pose is the camera's, a static or time-varying chain, else the default)."""
     s = ad.source
     cam = next((im.frame_id for im in ad.images if im.frame_id), "")
     cam = cam or next((c.frame_id for c in ad.calibrations if c.frame_id), "")
     body = _body_frame(ad)
-    found = tree.chain(cam, body) if cam else None
-    if found is not None:
-        root, t = found
+    track_msgs: Sequence[mr.PoseMsg | mr.TransformMsg] = ad.poses or ad.pose_transforms.get(body or "", [])
+    sem = frame_tree.resolve(track_msgs, cam, body, tree, ad.px4)
+    ad.semantics = sem
+    if sem.describes == "camera":
+        return (lambda t: np.tile(np.eye(4), (len(t), 1, 1))), sem.mount_source
+    if sem.mount_source != "config default":
+        chain = tree.chain_at(cam, body, np.zeros(1, dtype=np.int64))
+        assert chain is not None
+        root = chain[0]
         if body is not None and root != body:
             warn(
-                f"{s.log}: camera frame {cam!r} is not below {body!r} in /tf_static; "
+                f"{s.log}: camera frame {cam!r} is not below {body!r} in the transform tree; "
                 f"using its transform from {root!r}"
             )
-        return t, f"/tf_static {root} -> {cam}"
+
+        def at(t: NDArray[np.int64]) -> F64:
+            found = tree.chain_at(cam, body, t)
+            assert found is not None
+            return found[1]
+
+        return at, sem.mount_source
     default = body_from_cam(math.radians(cfg.default_camera_tilt_down_deg), cfg.default_camera_translation_m)
     warn(
         f"{s.log}: no body->camera transform for camera frame {cam or '(unnamed)'!r} on /tf_static; "
         "using the "
-        f"configured default (forward camera tilted {cfg.default_camera_tilt_down_deg:g} deg down)"
+        f"configured default (forward camera tilted {cfg.default_camera_tilt_down_deg:g} deg down); "
+        "SfM checks it against the images"
     )
-    return default, "config default"
+    m = default.matrix()
+    return (lambda t: np.tile(m, (len(t), 1, 1))), "config default"
 
 
 def _body_frame(ad: _AgentData) -> str | None:
@@ -578,7 +611,7 @@ def _smoothed(
 
 def _agent_frames(
     ad: _AgentData,
-    b_from_c: RigidTransform,
+    b_from_c: Extrinsic,
     t0_ns: int,
     has_priors: bool,
     cfg: IngestConfig,
@@ -593,7 +626,8 @@ def _agent_frames(
         return [], {}, report
     stamps = np.array([im.stamp_ns for im in images], dtype=np.int64)
     offset_ns = round(cfg.time_offset_s * 1e9)
-    cam_m = b_from_c.matrix()
+    cam_m = b_from_c(stamps + offset_ns)  # (N, 4, 4): a gimbal moves with time
+    cam_r, cam_t = cam_m[:, :3, :3], cam_m[:, :3, 3]
 
     valid = np.ones(len(images), bool)
     world_from_cam = np.tile(np.eye(4), (len(images), 1, 1))
@@ -612,16 +646,16 @@ def _agent_frames(
             if sm is not None:
                 ad.smoothed = sm.track
                 estimator_from_cam = np.tile(np.eye(4), (len(images), 1, 1))
-                estimator_from_cam[:, :3, :3] = r @ cam_m[:3, :3]
-                estimator_from_cam[:, :3, 3] = pos + r @ cam_m[:3, 3]
+                estimator_from_cam[:, :3, :3] = r @ cam_r
+                estimator_from_cam[:, :3, 3] = pos + np.einsum("nij,nj->ni", r, cam_t)
                 use = sm.valid
                 pos = np.where(use[:, None], sm.position_m, pos)
                 r = np.where(use[:, None, None], sm.rotation.as_matrix(), r)
                 cov6 = sm.covariance if cov6 is None else np.where(use[:, None, None], sm.covariance, cov6)
-        world_from_cam[:, :3, :3] = r @ cam_m[:3, :3]
-        world_from_cam[:, :3, 3] = pos + r @ cam_m[:3, 3]
+        world_from_cam[:, :3, :3] = r @ cam_r
+        world_from_cam[:, :3, 3] = pos + np.einsum("nij,nj->ni", r, cam_t)
         if cov6 is not None:
-            cov_c = [camera_centre_covariance(cov6[i], r[i], cam_m[:3, 3]) for i in range(len(images))]
+            cov_c = [camera_centre_covariance(cov6[i], r[i], cam_t[i]) for i in range(len(images))]
         report["pose_covariance"] = cov6 is not None
         report["pose_range_s"] = [(int(track.t_ns[0]) - t0_ns) * 1e-9, (int(track.t_ns[-1]) - t0_ns) * 1e-9]
         dropped = int((~valid).sum())
@@ -684,8 +718,8 @@ def _agent_frames(
         )
         if truth_track is not None and tvalid[i]:
             m = np.eye(4)
-            m[:3, :3] = tr[i] @ cam_m[:3, :3]
-            m[:3, 3] = tpos[i] + tr[i] @ cam_m[:3, 3]
+            m[:3, :3] = tr[i] @ cam_r[i]
+            m[:3, 3] = tpos[i] + tr[i] @ cam_t[i]
             truth_out[frame_id] = m.tolist()
     report["frames"] = len(frames)
     report["calibrated"] = bool(calibs) and any(f.K is not None for f in frames)
@@ -699,12 +733,14 @@ def _agent_frames(
 
 @dataclass(frozen=True)
 class LogDescription:
-    """What `recon info` shows: the index and what ingest would pick (summary only)."""
+    """What `recon info` shows: the index and what ingest would pick (summary only), and what each agent's
+    poses describe (from a few messages)."""
 
     index: mr.LogIndex
     sources: list[AgentSource]
     static_topics: list[str]
     problem: str = ""  # why ingest could not pick anything, when it could not
+    pose_semantics: dict[str, PoseSemantics] = field(default_factory=dict)
 
 
 def describe_log(path: Path, cfg: IngestConfig) -> LogDescription:
@@ -714,4 +750,49 @@ def describe_log(path: Path, cfg: IngestConfig) -> LogDescription:
         problem = ""
     except InputFileError as exc:
         sources, problem = [], str(exc)
-    return LogDescription(index, sources, static_topics(index), problem)
+    semantics = pose_semantics_preview(index, sources) if sources else {}
+    return LogDescription(index, sources, static_topics(index), problem, semantics)
+
+
+_PREVIEW_TF = 2000  # time-varying transforms read for the preview: enough to see every edge of a tree
+
+
+def pose_semantics_preview(index: mr.LogIndex, sources: Sequence[AgentSource]) -> dict[str, PoseSemantics]:
+    """Agent -> what its poses describe (recon.frame_tree), from the first pose and image messages, the
+    static transforms and the first time-varying ones, in one pass that stops as soon as it has them:
+    a few chunks, not the whole log."""
+    statics_t, dyn_t = set(static_topics(index)), set(dynamic_tf_topics(index))
+    firsts = {t for s in sources for t in (s.pose_topic, s.image_topic) if t}
+    want_static = sum(index.channels[t].count for t in statics_t)
+    found: dict[str, mr.LogMessage] = {}
+    statics: list[mr.TransformMsg] = []
+    dynamics: list[mr.TransformMsg] = []
+    n_static = 0
+    with mr.McapLog(index.path) as log:
+        for m in log.messages(sorted(statics_t | dyn_t | firsts)):
+            if m.topic in statics_t:
+                n_static += 1
+                if isinstance(m, mr.TransformMsg):
+                    statics.append(m)
+            elif m.topic in dyn_t and isinstance(m, mr.TransformMsg) and len(dynamics) < _PREVIEW_TF:
+                dynamics.append(m)
+            if m.topic in firsts and not isinstance(m, mr.BadMsg):
+                found.setdefault(m.topic, m)
+            done_dyn = not dyn_t or len(dynamics) >= _PREVIEW_TF
+            if len(found) == len(firsts) and n_static >= want_static and done_dyn:
+                break
+    tree = TransformTree(statics, dynamics)
+    out: dict[str, PoseSemantics] = {}
+    for s in sources:
+        pose = found.get(s.pose_topic or "")
+        if not isinstance(pose, mr.PoseMsg | mr.TransformMsg):
+            continue
+        img = found.get(s.image_topic)
+        cam = img.frame_id if isinstance(img, mr.ImageMsg | mr.RawImageMsg) else ""
+        contract = lc.body_frame(s.namespace) if s.namespace else None
+        px4 = isinstance(pose, mr.PoseMsg) and frame_tree.is_px4(pose)
+        if px4:
+            assert isinstance(pose, mr.PoseMsg)
+            pose = frame_tree.px4_to_enu_flu(pose)
+        out[s.agent] = frame_tree.resolve([pose], cam, contract, tree, px4)
+    return out

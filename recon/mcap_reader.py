@@ -94,6 +94,7 @@ _SCHEMA_KINDS: dict[str, str] = {
     "nav_msgs/Odometry": KIND_POSE,
     "geometry_msgs/PoseStamped": KIND_POSE,
     "foxglove.PoseInFrame": KIND_POSE,
+    "px4_msgs/VehicleOdometry": KIND_POSE,
     "foxglove.FrameTransform": KIND_TRANSFORM,
     "foxglove.FrameTransforms": KIND_TRANSFORM,
     "tf2_msgs/TFMessage": KIND_TRANSFORM,
@@ -107,6 +108,7 @@ _SCHEMA_KINDS: dict[str, str] = {
 _POSE_RANK = {
     "geometry_msgs/PoseWithCovarianceStamped": 0,
     "nav_msgs/Odometry": 1,
+    "px4_msgs/VehicleOdometry": 1,
     "geometry_msgs/PoseStamped": 2,
     "foxglove.PoseInFrame": 3,
     "foxglove.FrameTransform": 4,
@@ -458,6 +460,8 @@ def _normalise(topic: str, schema: str, log_ns: int, msg: Any) -> list[LogMessag
         pose = _g(msg, "pose")
         p, q = _vec3(_g(pose, "position")), _quat(_g(pose, "orientation"))
         return [PoseMsg(topic, log_ns, t, _frame(msg), "", p, q, None)]
+    if schema == "px4_msgs/VehicleOdometry":
+        return [_px4_odometry(topic, log_ns, msg)]
     if schema in ("foxglove.PosesInFrame", "nav_msgs/Path"):
         # Foxglove lists poses; nav_msgs/Path lists PoseStamped (each with its own header).
         poses = [_g(ps, "pose", ps) if schema == "nav_msgs/Path" else ps for ps in _g(msg, "poses")]
@@ -495,6 +499,27 @@ def _normalise(topic: str, schema: str, log_ns: int, msg: Any) -> list[LogMessag
             )
         ]  # fmt: skip
     return []
+
+
+# PX4's frame ids as recon.frame_tree names them (it converts NED/FRD to ENU/FLU).
+PX4_POSE_FRAMES = {1: "px4/ned", 2: "px4/frd_world"}
+PX4_BODY_FRAME = "px4/frd"
+
+
+def _px4_odometry(topic: str, log_ns: int, msg: Any) -> PoseMsg:
+    """px4_msgs/VehicleOdometry as logged: NED (or FRD-world) position, q (w, x, y, z) of the FRD body;
+    variances on the diagonal. Its stamps count from the autopilot's boot, so the log time is used."""
+    frame = PX4_POSE_FRAMES.get(int(_g(msg, "pose_frame", 1)))
+    if frame is None:
+        raise ValueError(f"pose_frame {_g(msg, 'pose_frame')} is neither NED (1) nor FRD (2)")
+    w, x, y, z = (float(v) for v in _g(msg, "q"))
+    q = _quat({"x": x, "y": y, "z": z, "w": w})
+    p = np.array([float(v) for v in _g(msg, "position")])
+    var = np.array([float(v) for k in ("position_variance", "orientation_variance") for v in _g(msg, k, [])])
+    cov = np.diag(var) if var.size == 6 and np.all(np.isfinite(var)) and np.any(var > 0) else None
+    if not np.all(np.isfinite(p)):
+        raise ValueError("non-finite position")
+    return PoseMsg(topic, log_ns, log_ns, frame, PX4_BODY_FRAME, p, q, cov)
 
 
 def _single_transform_schema(tf: Any) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 from aerial_common.config import to_dict
 from aerial_common.errors import InputFileError, UserError
 from recon import ingest as ingest_mod
-from recon import sources
+from recon import mount, sources
 from recon.config import ReconConfig
 from recon.dense import planned_steps, run_dense
 from recon.enhance import enhance_frames
@@ -237,8 +237,11 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
         finally:
             ctx.progress.end()
         result_frames, stats = res.frames, dict(res.stats)
+        ctx.warnings.extend(f"{layout.root}: {w}" for w in stats.get("warnings", []))
     by_id = {f.frame_id: f for f in result_frames}
     merged = [by_id.get(f.frame_id, f) for f in frames]
+    # Frames SfM did not see get the rotation priors SfM re-derived for their camera, too.
+    merged = mount.rederive_priors(merged, stats.get("rotation_priors", {}), set(by_id))
     write_frames_json(layout.sfm_frames, merged)
     layout.publish_frames(merged)
     n_reg = sum(f.status == "registered" for f in result_frames)
@@ -255,7 +258,7 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     keep = (
         "frames", "registered", "unregistered", "georegistration", "metric", "keypoints", "points",
         "mean_reprojection_error_px", "mean_track_length", "refined_minus_prior", "timings_s", "pairing",
-        "models", "cameras",
+        "models", "cameras", "rotation_priors", "mapper",
     )  # fmt: skip
     return {
         **{k: stats[k] for k in keep if k in stats},

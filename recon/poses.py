@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from aerial_common.frames import RigidTransform, skew
+from aerial_common.frames import skew
 from recon import mcap_reader as mr
 
 F64 = NDArray[np.float64]
@@ -78,28 +78,3 @@ def camera_centre_covariance(cov6: F64, site_from_body_rot: F64, t_body_cam_m: F
     a = np.hstack([np.eye(3), -skew(site_from_body_rot @ t_body_cam_m)])
     c = a @ cov6 @ a.T
     return 0.5 * (c + c.T)
-
-
-class StaticTree:
-    """/tf_static as child -> (parent, parent_from_child)."""
-
-    def __init__(self, msgs: Sequence[mr.TransformMsg]) -> None:
-        self.parent: dict[str, tuple[str, RigidTransform]] = {}
-        for m in msgs:
-            self.parent[m.child_frame_id] = (
-                m.parent_frame_id,
-                RigidTransform.from_quat_xyzw(m.q_xyzw, m.translation_m),
-            )
-
-    def chain(self, child: str, stop_at: str | None) -> tuple[str, RigidTransform] | None:
-        """(ancestor, ancestor_from_child): up to `stop_at` when it is an ancestor, else to the root.
-        None when `child` has no static parent."""
-        if child not in self.parent:
-            return None
-        frame, acc = child, RigidTransform.identity()
-        for _ in range(64):  # guards against a cycle in a malformed tree
-            if frame == stop_at or frame not in self.parent:
-                break
-            parent, t = self.parent[frame]
-            acc, frame = t @ acc, parent
-        return frame, acc

@@ -57,7 +57,7 @@ from scipy.spatial import cKDTree
 
 from aerial_common.config import spec, to_dict
 from aerial_common.errors import InputFileError
-from recon import colmap
+from recon import colmap, mount
 from recon.frames import FrameRecord, atomic_write_text, image_name, replace_dir, rotation_difference_deg
 
 F64 = NDArray[np.float64]
@@ -121,6 +121,19 @@ class SfmConfig:
     )
     min_observations: int = spec(
         30, lo=3, hi=100000, doc="prior_poses: a frame with fewer triangulated keypoints is unregistered"
+    )
+    check_rotation_priors: bool = spec(
+        True,
+        doc="measure each camera's mount from the verified pairs' relative rotations (recon.mount): "
+        "re-derive the rotation priors with a mount that differs from the log's, and map from the "
+        "position priors only where no mount explains the images",
+    )
+    min_prior_pose_fraction: float = spec(
+        0.8,
+        lo=0.0,
+        hi=1.0,
+        doc="prior_poses registering fewer keyframes than this: the incremental mapper (position "
+        "priors only) runs too and the model that registers more is kept (0: never)",
     )
     multiple_models: bool = spec(True, doc="let the mapper start new models; the largest is kept")
     ba_global_ratio: float = spec(
@@ -460,7 +473,32 @@ def run_sfm(
             pairing["matched_pairs"] = colmap.database_counts(db_path)["matched_pairs"]
         counts = colmap.database_counts(db_path)
         pairing["verified_pairs"] = counts["verified_pairs"]
+        rotation_priors: dict[str, Any] = {"checked": False}
+        logged_frames = list(frames)
+        if cfg.check_rotation_priors and cfg.use_prior_position:
+            # The rotation priors decide where prior_poses triangulates: check them against the images.
+            check = mount.check_rotation_priors(frames, names, colmap.relative_poses(db_path), sigmas)
+            frames = check.frames
+            rotation_priors = {"checked": True, "trusted": check.trusted, "agents": check.report}
+            mount_warnings = check.warnings
+            if from_prior_poses and not check.trusted:
+                from_prior_poses = False
+            t = lap("mount_check", t)
+        else:
+            mount_warnings = []
+        rotation_priors["used"] = from_prior_poses
         mapping_ba: list[dict[str, Any]] = []
+        incremental_opts = colmap.MapperOptions(
+            use_prior_position=cfg.use_prior_position,
+            robust_prior_loss=cfg.robust_prior_loss,
+            refine_intrinsics=cfg.refine_intrinsics,
+            num_threads=cfg.num_threads,
+            seed=cfg.seed,
+            min_num_matches=cfg.min_num_inliers,
+            min_model_size=cfg.min_model_size,
+            multiple_models=cfg.multiple_models,
+            ba_global_ratio=cfg.ba_global_ratio,
+        )
         if from_prior_poses:
             sub: dict[str, float] = {}
             sub_cpu: dict[str, float] = {}
@@ -468,23 +506,21 @@ def run_sfm(
                 frames, names, db_path, image_dir, work_dir, cfg, sub, sub_cpu
             )
             models = [prior_model]
+            enough = sum(k >= cfg.min_observations for k in prior_model.observations_per_image().values())
+            if enough < cfg.min_prior_pose_fraction * len(frames):
+                # A wrong rotation prior must not fail a solvable log: map from the positions too.
+                alt = colmap.incremental_map(db_path, image_dir, work_dir / ".mapper", incremental_opts)
+                if alt and alt[0].num_registered > enough:
+                    from_prior_poses = False
+                    models, mapping_ba = alt, []
+                    mount_warnings.append(
+                        f"prior-pose mapping registered {enough} of {len(frames)} keyframes; the mapper from "
+                        f"the position priors only registered {alt[0].num_registered}: its model is kept"
+                    )
+                rotation_priors["fallback_registered"] = alt[0].num_registered if alt else 0
+                rotation_priors["used"] = from_prior_poses
         else:
-            models = colmap.incremental_map(
-                db_path,
-                image_dir,
-                work_dir / ".mapper",
-                colmap.MapperOptions(
-                    use_prior_position=cfg.use_prior_position,
-                    robust_prior_loss=cfg.robust_prior_loss,
-                    refine_intrinsics=cfg.refine_intrinsics,
-                    num_threads=cfg.num_threads,
-                    seed=cfg.seed,
-                    min_num_matches=cfg.min_num_inliers,
-                    min_model_size=cfg.min_model_size,
-                    multiple_models=cfg.multiple_models,
-                    ba_global_ratio=cfg.ba_global_ratio,
-                ),
-            )
+            models = colmap.incremental_map(db_path, image_dir, work_dir / ".mapper", incremental_opts)
         t = lap("mapping", t)
         if from_prior_poses:
             timings.update(sub)  # the mapping's parts (inside "mapping")
@@ -528,6 +564,11 @@ def run_sfm(
     cpu["total"] = time.process_time() - c_start
 
     posed = model.world_from_cam() if model is not None else {}
+    if rotation_priors.get("checked") and georeg == "pose_priors":
+        # The registered model measures the mount far better than the pairs did (every frame, after BA).
+        implied = mount.mount_from_model(logged_frames, names, posed)
+        frames, more = mount.adopt_model_mount(frames, logged_frames, implied, rotation_priors["agents"])
+        mount_warnings += more
     out_frames, d_pos, d_rot = [], [], []
     disagree = 0
     for f, n in zip(frames, names):
@@ -546,6 +587,8 @@ def run_sfm(
         else:
             out_frames.append(f.replace(status="unregistered", world_from_cam_refined=None))
 
+    lever_arm = mount.lever_arm_check(out_frames) if georeg == "pose_priors" else {}
+    mount_warnings += mount.lever_arm_warnings(lever_arm)
     stats: dict[str, Any] = {
         "frames": len(frames),
         "registered": len(posed) - disagree,
@@ -553,6 +596,8 @@ def run_sfm(
         "rejected_prior_disagreement": disagree,
         "unregistered_few_observations": few_observations,
         "mapper": "prior_poses" if from_prior_poses else "incremental",
+        "rotation_priors": {**rotation_priors, "lever_arm": lever_arm},
+        "warnings": mount_warnings,
         "georegistration": georeg,
         "metric": georeg != "none",
         "alignment": alignment,

@@ -197,3 +197,15 @@ def planned_images(paths: Sequence[Path], cfg: IngestConfig) -> int:
 
 def static_topics(index: mr.LogIndex) -> list[str]:
     return [c.topic for c in index.of_kind(mr.KIND_TRANSFORM) if c.topic.rstrip("/").endswith("tf_static")]
+
+
+def dynamic_tf_topics(index: mr.LogIndex) -> list[str]:
+    """ROS's time-varying transform topics (tf2_msgs/TFMessage on "/tf" or "/<ns>/tf"): a gimbal, a
+    camera on a moving mount."""
+    return [
+        c.topic
+        for c in index.of_kind(mr.KIND_TRANSFORM)
+        if c.count > 0
+        and c.topic.rstrip("/").rsplit("/", 1)[-1] == "tf"
+        and mr.normalise_schema_name(c.schema_name) == "tf2_msgs/TFMessage"
+    ]

@@ -146,9 +146,11 @@ def write_ros2_log(
     with_calibration: bool = True,
     with_tf_static: bool = True,
     raw_images: Sequence[tuple[int, NDArray[np.uint8]]] = (),
+    odometry_child: str | None = None,
 ) -> Path:
     """Write the log. images: (stamp ns, JPEG bytes); poses: (stamp ns, position m, q_xyzw, 6x6 cov or
-    None) of `map_from_body`; raw_images: (stamp ns, RGB uint8 array) on /<ns>/camera/image_raw."""
+    None) of `map_from_body`; raw_images: (stamp ns, RGB uint8 array) on /<ns>/camera/image_raw;
+    odometry_child: the Odometry's child_frame_id (default the body frame)."""
     p = f"/{namespace}" if namespace else ""
     fp = f"{namespace}/" if namespace else ""
     body, link, optical = f"{fp}base_link", f"{fp}camera_link", f"{fp}camera_optical_frame"
@@ -198,7 +200,7 @@ def write_ros2_log(
                     zero = {"x": 0.0, "y": 0.0, "z": 0.0}
                     msg = {
                         "header": _header(t, "map"),
-                        "child_frame_id": body,
+                        "child_frame_id": body if odometry_child is None else odometry_child,
                         "pose": pwc,
                         "twist": {"twist": {"linear": zero, "angular": zero}, "covariance": [0.0] * 36},
                     }

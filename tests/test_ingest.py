@@ -29,10 +29,11 @@ from aerial_common.frames import RigidTransform, body_from_cam, rot_z
 from flightsim.interfaces import BodyState, NavEstimate
 from flightsim.logwriter import LogRates, McapLogWriter
 from recon import mcap_reader as mr
+from recon.frame_tree import TransformTree
 from recon.frames import read_frames_json
 from recon.ingest import IngestConfig, describe_log, ingest
 from recon.layout import RunLayout
-from recon.poses import PoseTrack, StaticTree, camera_centre_covariance
+from recon.poses import PoseTrack, camera_centre_covariance
 from recon.sources import plan_sources
 from tests.ros2_fixture import split_extrinsic, write_ros2_log
 
@@ -292,6 +293,25 @@ def test_split_logs_merge_and_duplicates_are_refused(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- ROS 2 and JSON logs
+
+
+def test_odometry_of_the_optical_frame_is_taken_as_the_camera_pose(tmp_path: Path) -> None:
+    """Odometry whose child is the image's own frame, no /tf_static: the poses are the camera's
+    (identity mount), not the body's with the default mount, and ingest does not warn about the mount."""
+    rng = np.random.default_rng(4)
+    t0, imgs, poses = _ros2_inputs(rng)
+    path = write_ros2_log(
+        tmp_path / "cam.mcap", images=imgs, poses=poses, body_from_cam=EXTRINSIC, K=K, D=D, width=W,
+        height=H, pose_kind="odometry", with_tf_static=False, odometry_child="drone1/camera_optical_frame",
+    )  # fmt: skip
+    out = ingest([path], RunLayout(tmp_path / "run"), IngestConfig())
+    assert not any("/tf_static" in w for w in out.warnings)
+    rep = out.report["agents"][0]
+    assert rep["extrinsic_source"] == "the pose is the camera's" and "the camera" in rep["pose_semantics"]
+    for (t_ns, _), f in zip(imgs, out.frames):
+        p, r = body_pose(0, (t_ns - t0) * 1e-9)
+        np.testing.assert_allclose(f.world_from_cam_prior[:3, :3], r, atol=1e-9)
+        np.testing.assert_allclose(f.world_from_cam_prior[:3, 3], p, atol=1e-9)
 
 
 def _ros2_inputs(rng: np.random.Generator, n_img: int = 6):
@@ -576,9 +596,9 @@ def test_static_tree_composes_chains() -> None:
     def msg(parent: str, child: str, t: RigidTransform) -> mr.TransformMsg:
         return mr.TransformMsg("/tf_static", 0, 0, parent, child, t.translation, t.quat_xyzw)
 
-    tree = StaticTree([msg("d/base_link", "d/camera_link", a), msg("d/camera_link", "d/optical", b)])
-    root, t = tree.chain("d/optical", "d/base_link")
-    assert root == "d/base_link"
-    np.testing.assert_allclose(t.matrix(), EXTRINSIC.matrix(), atol=1e-12)
-    assert tree.chain("d/optical", None)[0] == "d/base_link"  # the root of the chain
-    assert tree.chain("elsewhere", None) is None
+    tree = TransformTree([msg("d/base_link", "d/camera_link", a), msg("d/camera_link", "d/optical", b)])
+    root, t = tree.chain_at("d/optical", "d/base_link", np.zeros(2, dtype=np.int64))
+    assert root == "d/base_link" and t.shape == (2, 4, 4)
+    np.testing.assert_allclose(t[1], EXTRINSIC.matrix(), atol=1e-12)
+    assert tree.chain_at("d/optical", None, np.zeros(1, dtype=np.int64))[0] == "d/base_link"  # the root
+    assert tree.chain_at("elsewhere", None, np.zeros(1, dtype=np.int64)) is None

@@ -395,6 +395,9 @@ def test_info_shows_topics_and_picks(ros2_log: Path, noise_log: Path) -> None:
     assert "/drone1/camera/image_raw/compressed" in out and "sensor_msgs/msg/CompressedImage" in out
     assert "/drone1/odom (nav_msgs/msg/Odometry)" in out and "pose prior of drone1" in out
     assert "body→camera extrinsics" in out and "read from the index" in out
+    # What the poses describe, from the first messages and the transform tree.
+    semantics = "drone1: poses of the body (drone1/base_link), ENU/FLU; mount: /tf_static drone1/base_link"
+    assert semantics in " ".join(out.split())
     r = recon("info", noise_log)
     assert r.exit_code == 0 and "ground truth: yes" in r.stdout and "/truth/agent2/pose" in r.stdout
 
