@@ -415,7 +415,7 @@ def _publish_structure_truth(
     target = layout.structure_ply.with_name(lc.ATTACHMENT_STRUCTURE_TRUTH)
     for path, index in zip(paths, indexes):
         if read_truth and any(a.name == lc.ATTACHMENT_STRUCTURE_TRUTH for a in index.attachments):
-            with mr.McapLog(path) as log:
+            with logs.open_log(path) as log:
                 data = log.attachment(lc.ATTACHMENT_STRUCTURE_TRUTH)
             if data is not None:
                 atomic_write_bytes(target, data)
@@ -892,7 +892,7 @@ def pose_semantics_preview(index: mr.LogIndex, sources: Sequence[AgentSource]) -
     statics: list[mr.TransformMsg] = []
     dynamics: list[mr.TransformMsg] = []
     n_static = 0
-    with mr.McapLog(index.path) as log:
+    with logs.open_log(index.path) as log:
         for m in log.messages(sorted(statics_t | dyn_t | firsts)):
             if m.topic in statics_t:
                 n_static += 1

@@ -344,7 +344,7 @@ def test_from_dense_asks_the_dense_stage_to_recompute(
     """`--from dense` redoes the depth maps (docs/run-layout.md): the stage is called with fresh=True; a
     plain resume after a kill is not (its maps are kept)."""
     out = tmp_path / "run"
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
     calls: list[bool] = []
     original = pipeline.run_dense
 
@@ -353,10 +353,10 @@ def test_from_dense_asks_the_dense_stage_to_recompute(
         return original(*args, fresh=fresh, **kwargs)
 
     monkeypatch.setattr(pipeline, "run_dense", recording)
-    assert recon("run", noise_log, "-o", out, "--config", fast_config, "--from", "dense").exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config, "--from", "dense").exit_code == NOISE_EXIT
     assert calls == [True]
     RunLayout(out).invalidate("dense")  # as a killed dense stage leaves it: no report
-    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == 0
+    assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
     assert calls == [True, False]
 
 
