@@ -158,16 +158,11 @@ def main() -> None:
     heads = " | ".join(f"{lo:g}–{hi:g} m" for lo, hi in BANDS_M)
     print(f"| agent | poses | all | {heads} | CPU / wall s |")
     print("|---|---|---|" + "---|" * len(BANDS_M) + "---|")
-    for agent, name, vals, counts, note in rows:
+    for i, (agent, name, vals, counts, note) in enumerate(rows):
         cells = " | ".join("—" if n == 0 else f"{v:.3f}" for v, n in zip(vals[1:], counts))
         print(f"| {agent} | {name} | {vals[0]:.3f} | {cells} | {note} |")
-    print(
-        "| | images per band | "
-        + str(sum(rows[0][3]))
-        + " | "
-        + " | ".join(str(n) for n in rows[0][3])
-        + " | |"
-    )
+        if i + 1 == len(rows) or rows[i + 1][0] != agent:  # each agent's image counts under its rows
+            print(f"| {agent} | images per band | {sum(counts)} | " + " | ".join(map(str, counts)) + " | |")
     print(f"\npeak RSS {peak_mb:.0f} MB")
 
 
