@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from aerial_common.config import from_dict
 from aerial_common.errors import ConfigError, InputFileError
@@ -184,6 +185,28 @@ def test_mapping_from_prior_poses_without_incremental_registration(scene) -> Non
     ]
     assert np.median(rel) < 0.1 and max(rel) < 0.5
     assert res.stats["mean_reprojection_error_px"] < 1.0
+
+
+@pytest.mark.slow
+def test_wrong_rotation_priors_fall_back_to_the_positions(scene) -> None:
+    """Rotation priors each off by a different 30-60° (no fixed mount explains them): SfM maps from the
+    position priors only and still registers the textured frames, metric, near the truth."""
+    root, ds, frames, truth = scene
+    rng = np.random.default_rng(8)
+    subset = ds.frames[:16]
+    bad = []
+    for f in subset:
+        m = np.array(f.world_from_cam_prior)
+        axis = rng.normal(size=3)
+        angle = np.radians(rng.uniform(30.0, 60.0))
+        m[:3, :3] = m[:3, :3] @ Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+        bad.append(f.replace(world_from_cam_prior=m))
+    res = run_sfm(bad, ds.image_dir, root / "run_bad_rotations", SfmConfig(**FAST), root / "colmap.log")
+    rp = res.stats["rotation_priors"]
+    assert rp["checked"] and not rp["used"] and res.stats["mapper"] == "incremental"
+    assert res.georegistration == "pose_priors" and res.num_registered >= 14
+    ref = pose_errors(res.frames, truth, "refined")
+    assert ref.centre_rmse_m < 0.2  # the priors are 0.3 m per axis
 
 
 def test_missing_image_is_an_input_error(scene, tmp_path: Path) -> None:
