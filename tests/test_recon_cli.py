@@ -353,7 +353,9 @@ def test_from_dense_asks_the_dense_stage_to_recompute(
         return original(*args, fresh=fresh, **kwargs)
 
     monkeypatch.setattr(pipeline, "run_dense", recording)
-    assert recon("run", noise_log, "-o", out, "--config", fast_config, "--from", "dense").exit_code == NOISE_EXIT
+    assert (
+        recon("run", noise_log, "-o", out, "--config", fast_config, "--from", "dense").exit_code == NOISE_EXIT
+    )
     assert calls == [True]
     RunLayout(out).invalidate("dense")  # as a killed dense stage leaves it: no report
     assert recon("run", noise_log, "-o", out, "--config", fast_config).exit_code == NOISE_EXIT
