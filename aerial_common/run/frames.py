@@ -342,7 +342,9 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
     if row["fx"] != "":
         fx, fy, cx, cy = (float(row[k]) for k in ("fx", "fy", "cx", "cy"))
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    dist = [float(row[k]) for k in ("k1", "k2", "p1", "p2")] + ([float(row["k3"])] if row["k3"] != "" else [])
+    dist = np.array(
+        [float(row[k]) for k in ("k1", "k2", "p1", "p2")] + ([float(row["k3"])] if row["k3"] != "" else [])
+    )
     cov = None
     if row["prior_cov_xx"] != "":
         cov = np.zeros((3, 3))
@@ -367,7 +369,7 @@ def frame_from_row(row: dict[str, str]) -> FrameRecord:
         world_from_cam_estimator=pose("estimator"),
         has_prior=prior is not None,
         sfm_camera_model=model or None,
-        sfm_camera_params=[float(v) for v in params.split()] if model else None,
+        sfm_camera_params=np.array([float(v) for v in params.split()]) if model else None,
     )
 
 
