@@ -1,4 +1,4 @@
-"""Benchmark of the dense stage (issue 5) on a finished sparse run, beside its ground-truth ceiling.
+"""Benchmark of the dense stage on a finished sparse run, beside its ground-truth ceiling.
 
 On a run directory with a finished sfm stage and the simulated log's truth (default: a copy of
 runs/sample made under runs/bench-dense; runs/sample itself is never written):

@@ -1,4 +1,4 @@
-"""Defect localisation against the simulator's ground truth, on a finished run (issue 6).
+"""Defect localisation against the simulator's ground truth, on a finished run.
 
 Every true defect (ingest/truth.json) is projected with the TRUE camera pose into each frame that sees it;
 that pixel is then "clicked" through the frame's recorded pose with `Surface.pick_pixel` — the function the
@@ -110,7 +110,7 @@ def main() -> None:
     print(_row("refined pose → exact structure as the mesh (pose error only)", e_exact))
     print(_row("UWB pose → run's surface (the unregistered fallback, raw)", e_raw))
     print(_row("UWB pose drift-corrected → run's surface", np.asarray(corrected)))
-    print("\ntargets (issue 6): ≤ 5 cm median on the reconstructed surface, ≤ 25 cm with the fallback")
+    print("\ntargets: ≤ 5 cm median on the reconstructed surface, ≤ 25 cm with the fallback")
 
 
 if __name__ == "__main__":

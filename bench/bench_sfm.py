@@ -104,7 +104,7 @@ def bench_sfm(
         poses=poses,
     )
     print(f"rendered {len(ds.frames)} frames at 640x480 in {time.perf_counter() - t0:.1f} s")
-    # The rendered texture yields ~7500 SIFT features per frame, far more than real footage (FACTS:
+    # The rendered texture yields ~7500 SIFT features per frame, far more than real footage (measured:
     # ~580 at 640x480 on a turbine); both methods get the same cap so the bench runs in minutes.
     ours_cfg = SfmConfig(num_threads=2, seed=seed, sift_max_num_features=max_features)
     base_cfg = dataclasses.replace(

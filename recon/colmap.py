@@ -520,7 +520,7 @@ class SparseModel:
         """Robust similarity (LO-RANSAC on camera centres) taking this model onto `xyz_m` (site frame);
         applied in place. None when fewer than `min_common_images` agree."""
         ro = pycolmap.RANSACOptions()
-        ro.max_error = float(max_error_m)  # must be > 0 (FACTS)
+        ro.max_error = float(max_error_m)  # COLMAP refuses a max_error of 0
         ro.random_seed = int(seed)
         sim = pycolmap.align_reconstruction_to_locations(
             self._rec, list(names), np.asarray(xyz_m, dtype=float), int(min_common_images), ro

@@ -1,4 +1,4 @@
-"""The dense stage (issue 5): sparse model + registered frames → depth and normal maps → fused point cloud →
+"""The dense stage: sparse model + registered frames → depth and normal maps → fused point cloud →
 surface mesh and its browser copy, all in the site frame (z up, metres).
 
     report, warnings = run_dense(layout, frames, DenseConfig(), advance)

@@ -27,7 +27,7 @@ transpose / mirror, the disparity shift and the crop); the geometric pass is who
 work (`cv2.transform`, `cv2.remap`) rather than per-point gathers; the map files are written and read
 with numpy (the format is a 3-number text header and planar float32, byte-identical to pycolmap's).
 
-Traps handled here (FACTS.md): `stereoRectify` wants the translation shaped (3, 1); SGBM leaves its
+Traps handled here: `stereoRectify` wants the translation shaped (3, 1); SGBM leaves its
 leftmost numDisparities columns invalid (the window starts that far left of the reference); COLMAP's
 normal maps are planar (channel-major), which `pycolmap.NormalMap.from_array` silently assumes of its
 input (`write_normal_map` writes the planes). Import cv2 before pycolmap: with the reverse order cv2's

@@ -1,4 +1,4 @@
-"""Scoring of the dense reconstruction against the true structure surface (issue 5), in the style of
+"""Scoring of the dense reconstruction against the true structure surface, in the style of
 ETH3D and Tanks and Temples: accuracy, completeness and F-score at distance thresholds, overall and per
 height band / structure part. Only simulated logs carry the truth (`ingest/structure.ply` is the exact
 simulated surface, `ingest/truth.json` the true camera poses); for a real flight `evaluate_run` returns None.

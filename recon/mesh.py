@@ -1,4 +1,4 @@
-"""Dense fusion and surface meshing (issue 5): depth maps -> fused cloud -> cleaned mesh -> browser mesh.
+"""Dense fusion and surface meshing: depth maps -> fused cloud -> cleaned mesh -> browser mesh.
 
 `fuse` runs COLMAP's stereo fusion (pycolmap.stereo_fusion, CPU) over a COLMAP dense workspace whose
 geometric depth/normal maps were written by recon.depth (or recon.truth_depth, or PatchMatch with CUDA):

@@ -1,4 +1,4 @@
-"""Ground-truth depth and normal maps (the dense stage's ceiling, issue 5): the exact simulated structure
+"""Ground-truth depth and normal maps (the dense stage's ceiling): the exact simulated structure
 surface (`ingest/structure.ply`) ray-cast from the TRUE camera poses (`ingest/truth.json`), written in the
 COLMAP dense workspace format the dense stage uses, so that the same fusion and meshing fed with perfect
 depth show what the rest of the pipeline can reach.

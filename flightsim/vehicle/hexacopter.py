@@ -3,7 +3,7 @@
 Units: SI (m, s, rad, N, kg). Frames: site frame z up (ground at z = 0), body FLU (x forward, y left,
 z up); `world_from_body` maps body vectors to the site frame. Rotor speeds in rad/s.
 
-Model (figures from the AscTec NEO as in RotorS `neo11`, see docs/FACTS):
+Model (figures from the AscTec NEO as in RotorS `neo11`):
 
 - Six rotors on arms of length `arm_length_m` at 30°, 90°, …, 330° from body +x, spinning alternately
   counter-clockwise (rotor 0, front left) and clockwise, all thrusting along body +z. RotorS tilts the
