@@ -42,7 +42,7 @@ from aerial_common.run.frame_geo import georeference
 from aerial_common.run.frames import read_frames_json
 from aerial_common.run.layout import RunLayout
 from recon.photos import gimbal_angles
-from tests.photo_fixture import dji_xmp, write_photo
+from tests.fixtures.photo_fixture import dji_xmp, write_photo
 
 CONFIG = """
 [dense]

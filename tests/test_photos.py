@@ -21,7 +21,7 @@ from aerial_common.run.layout import RunLayout
 from recon.cli import EXIT_STAGE_FAILED, app
 from recon.ingest import IngestConfig, ingest
 from recon.photos import gimbal_angles, read_photo, world_from_cam_gimbal
-from tests.photo_fixture import dji_xmp, write_photo
+from tests.fixtures.photo_fixture import dji_xmp, write_photo
 
 ORIGIN = (47.3769, 8.5417, 480.0)
 T0 = datetime(2024, 6, 1, 9, 30, 0)
