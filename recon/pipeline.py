@@ -55,7 +55,7 @@ from recon.config import ReconConfig
 from recon.dense import planned_steps, run_dense
 from recon.enhance import enhance_frames
 from recon.keyframes import select_keyframes
-from recon.report import build_report
+from recon.report import build_report, prior_kind
 from recon.sfm import run_sfm
 from recon.verdicts import Verdict, judge
 from recon.worksize import needs_resize
@@ -296,7 +296,8 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
     # A rerun that reconstructs nothing must not leave the previous model looking current.
     shutil.rmtree(layout.model_dir, ignore_errors=True)
     layout.points_ply.unlink(missing_ok=True)
-    keeps = "every frame keeps its UWB pose" if has_priors else "no frame gets a pose"
+    kind = prior_kind(ingest_rep)
+    keeps = f"every frame keeps its {kind}" if has_priors else "no frame gets a pose"
     if len(keyframes) < 2:
         ctx.warnings.append(f"{layout.root}: {len(keyframes)} keyframe(s): too few for SfM; {keeps}")
         result_frames = [f.replace(status="unregistered") for f in keyframes]
@@ -323,7 +324,7 @@ def stage_sfm(ctx: _Context) -> dict[str, Any]:
         ctx.warnings.append(
             f"{layout.root}: {n_unreg} of {len(result_frames)} keyframes not registered by SfM "
             "(e.g. too little texture); "
-            + ("they keep their UWB poses" if has_priors else "they have no pose")
+            + (f"they keep their {kind}s" if has_priors else "they have no pose")
         )
     if n_reg and has_priors and not stats.get("metric", False):
         ctx.warnings.append(f"{layout.root}: the model could not be put in the site frame (not metric)")

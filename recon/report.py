@@ -95,6 +95,11 @@ def unregistered_stretches(frames: Sequence[FrameRecord], min_frames: int = 1) -
     return out
 
 
+def prior_kind(ingest_report: Mapping[str, Any]) -> str:
+    """What a frame's prior is, in the words of the summary: a photo's GPS position, else the logged pose."""
+    return "GPS position" if ingest_report.get("input") == "photos" else "UWB pose"
+
+
 def build_report(
     layout: RunLayout,
     frames: Sequence[FrameRecord],
@@ -167,6 +172,7 @@ def build_report(
         "unregistered_stretches": unregistered_stretches(frames, cfg.stretch_min_frames),
         "metric": metric,
         "has_priors": bool(ingest.get("has_priors", False)),
+        "prior_kind": prior_kind(ingest),
         "georegistration": sfm.get("georegistration"),
         "mean_reprojection_error_px": reproj,
         "mean_reprojection_error_plausible": plausible,
@@ -363,7 +369,7 @@ def summary_renderable(
         )
     elif not report["metric"] and reg:
         parts.append(Text("the model is not metric (not in the site frame)", style="yellow"))
-    keeps = "they keep their UWB poses" if report["has_priors"] else "no pose"
+    keeps = f"they keep their {report.get('prior_kind', 'UWB pose')}s" if report["has_priors"] else "no pose"
     for s in report["unregistered_stretches"]:
         # Without priors the height along the flight is unknown (null).
         z = "" if s.get("z_min_m") is None else f", z {s['z_min_m']:.1f}–{s['z_max_m']:.1f} m"

@@ -186,6 +186,7 @@ def test_recon_run_on_a_photo_folder(tmp_path: Path) -> None:
     assert r.exit_code == EXIT_STAGE_FAILED and "sfm: failed: 0 of 6 keyframes registered" in r.output, (
         r.output
     )
+    assert "every frame keeps its GPS position" in r.output and "UWB" not in r.output
     layout = RunLayout(out)
     rep = layout.read_stage_report("ingest")
     assert rep["input"] == "photos" and rep["has_priors"] and rep["frames"] == 6
