@@ -25,7 +25,7 @@ import contextlib
 import os
 import shutil
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -746,14 +746,25 @@ class MapperOptions:
     ba_global_ratio: float = 1.1  # global BA each time the model grows by this factor (COLMAP's default)
 
 
+def _emptied(directory: Path) -> Path:
+    """`directory`, created empty (a mapper's scratch output)."""
+    directory = Path(directory)
+    shutil.rmtree(directory, ignore_errors=True)
+    directory.mkdir(parents=True)
+    return directory
+
+
+def _largest_first(recs: Mapping[int, pycolmap.Reconstruction]) -> list[SparseModel]:
+    models = [SparseModel(r) for r in recs.values()]
+    return sorted(models, key=lambda m: m.num_registered, reverse=True)
+
+
 def incremental_map(
     db_path: Path, image_dir: Path, scratch_dir: Path, opts: MapperOptions
 ) -> list[SparseModel]:
     """COLMAP's incremental mapper (prior-weighted BA when `use_prior_position`). Returns the models,
     largest first. `scratch_dir` receives COLMAP's own output and is emptied first."""
-    scratch_dir = Path(scratch_dir)
-    shutil.rmtree(scratch_dir, ignore_errors=True)
-    scratch_dir.mkdir(parents=True)
+    scratch_dir = _emptied(scratch_dir)
     po = pycolmap.IncrementalPipelineOptions()
     po.use_prior_position = opts.use_prior_position
     po.use_robust_loss_on_prior_position = opts.robust_prior_loss
@@ -789,17 +800,14 @@ def incremental_map(
         po.mapper.constant_cameras = constant
     pycolmap.set_random_seed(opts.seed)
     recs = pycolmap.incremental_mapping(Path(db_path), Path(image_dir), scratch_dir, options=po)
-    models = [SparseModel(r) for r in recs.values()]
-    return sorted(models, key=lambda m: m.num_registered, reverse=True)
+    return _largest_first(recs)
 
 
 def global_map(db_path: Path, image_dir: Path, scratch_dir: Path, opts: MapperOptions) -> list[SparseModel]:
     """pycolmap's global mapper (GLOMAP's method: rotation averaging, then global positioning of cameras
     and points, then bundle adjustment and re-triangulation). It ignores pose priors: the model is in an
     arbitrary frame and scale. Returns the models, largest first; `scratch_dir` is emptied first."""
-    scratch_dir = Path(scratch_dir)
-    shutil.rmtree(scratch_dir, ignore_errors=True)
-    scratch_dir.mkdir(parents=True)
+    scratch_dir = _emptied(scratch_dir)
     po = pycolmap.GlobalPipelineOptions()
     po.min_num_matches = opts.min_num_matches
     po.min_model_size = opts.min_model_size
@@ -812,5 +820,4 @@ def global_map(db_path: Path, image_dir: Path, scratch_dir: Path, opts: MapperOp
     po.mapper.bundle_adjustment.ceres.use_gpu = False
     pycolmap.set_random_seed(opts.seed)
     recs = pycolmap.global_mapping(Path(db_path), Path(image_dir), scratch_dir, options=po)
-    models = [SparseModel(r) for r in recs.values()]
-    return sorted(models, key=lambda m: m.num_registered, reverse=True)
+    return _largest_first(recs)
